@@ -1,0 +1,181 @@
+//! The `taco-sim` binary, end to end: every subcommand on good and bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn taco_sim(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_taco-sim"))
+        .args(args)
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("taco-sim-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn data(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+const SCENARIO: &str = r#"{
+ "name": "cli_hover", "vehicle": {"preset": "crazyflie", "tau_m": 0.005}, "dt": 0.01, "duration": 0.5,
+ "trajectory": {"type": "hover", "position": [0, 0, 1]},
+ "gains": {"kp": [6.5, 6.5, 15.0], "kv": [4.0, 4.0, 9.0], "kR": 544.0, "kOmega": 46.64},
+ "initial_state": {"position": [0.1, 0, 1], "velocity": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1],
+                   "body_rates": [0, 0, 0], "rotor_speeds": [1788.53, 1788.53, 1788.53, 1788.53]}
+}"#;
+
+#[test]
+fn rollout_writes_the_reference_columns() {
+    let scen = tmp("hover.json");
+    std::fs::write(&scen, SCENARIO).unwrap();
+    let out = tmp("hover.csv");
+    let o = taco_sim(&[
+        "rollout",
+        scen.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        taco_sim::scenario::TRACE_COLUMNS.join(",")
+    );
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 51);
+    assert_eq!(rows[0][1], 0.1);
+    // The vehicle moves back towards the reference at x = 0.
+    assert!(rows[50][1] < 0.1 && rows[50][1] > 0.0);
+}
+
+#[test]
+fn rollout_names_the_bad_field() {
+    let cases = [
+        (
+            SCENARIO.replace("\"crazyflie\"", "\"bumblebee\""),
+            "vehicle.preset",
+        ),
+        (
+            SCENARIO.replace("[0, 0, 0, 1]", "[0, 0, 0, 2]"),
+            "initial_state.quat_xyzw",
+        ),
+        (SCENARIO.replace("\"kR\": 544.0", "\"kR\": -1.0"), "kR"),
+        (SCENARIO.replace("\"dt\": 0.01", "\"dt\": 0"), "dt"),
+        (SCENARIO.replace("[0.1, 0, 1]", "[0.1, 0]"), "position"),
+        (
+            SCENARIO.replace(
+                "\"position\": [0, 0, 1]}",
+                "\"position\": [0, 0, 1], \"speed\": 3}",
+            ),
+            "speed",
+        ),
+    ];
+    for (i, (text, field)) in cases.iter().enumerate() {
+        let scen = tmp(&format!("bad{i}.json"));
+        std::fs::write(&scen, text).unwrap();
+        let o = taco_sim(&[
+            "rollout",
+            scen.to_str().unwrap(),
+            "-o",
+            tmp("bad.csv").to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "case {i} accepted");
+        assert!(
+            err.contains(field),
+            "case {i}: `{err}` does not name `{field}`"
+        );
+    }
+}
+
+#[test]
+fn bench_reports_a_rate() {
+    let o = taco_sim(&["bench", "--batch", "9", "--steps", "20", "--reps", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("vehicle-steps/s: median"), "{s}");
+    let o = taco_sim(&["bench", "--batch", "0"]);
+    assert!(!o.status.success());
+}
+
+#[test]
+fn minsnap_then_fly_the_csv() {
+    let csv = tmp("square.csv");
+    let o = taco_sim(&[
+        "minsnap",
+        "--waypoint",
+        "0,0,1",
+        "--waypoint",
+        "1,0,1",
+        "--waypoint",
+        "1,-1,1.2",
+        "--waypoint",
+        "0,-1,1",
+        "--v-avg",
+        "1.0",
+        "-o",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).starts_with("3 pieces"));
+    let trace = tmp("square_trace.csv");
+    let o = taco_sim(&[
+        "fly",
+        "--trajectory",
+        csv.to_str().unwrap(),
+        "-o",
+        trace.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    let mean: f64 = s
+        .split("mean ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(mean > 0.0 && mean < 0.2, "{s}");
+    assert!(std::fs::read_to_string(trace).unwrap().lines().count() > 100);
+    // Bad waypoint text is refused with the offending value.
+    let o = taco_sim(&[
+        "minsnap",
+        "--waypoint",
+        "0,0",
+        "--waypoint",
+        "1,0,1",
+        "-o",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected x,y,z"));
+}
+
+#[test]
+fn fly_bundled_figure8() {
+    let o = taco_sim(&["fly", "--trajectory", &data("figure8.csv")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("tracking error: mean"));
+    let o = taco_sim(&[
+        "fly",
+        "--trajectory",
+        &data("figure8.csv"),
+        "--gains",
+        "1,2,3,4,5,6,7,nan",
+    ]);
+    assert!(!o.status.success());
+}
