@@ -119,10 +119,11 @@ fn finite(field: &str, v: &[f64]) -> Result<(), ScenarioError> {
 impl Scenario {
     pub fn from_json(text: &str) -> Result<Self, ScenarioError> {
         let de = &mut serde_json::Deserializer::from_str(text);
-        let s: Scenario = serde_path_to_error::deserialize(de).map_err(|e| ScenarioError::Json {
-            path: e.path().to_string(),
-            msg: e.into_inner().to_string(),
-        })?;
+        let s: Scenario =
+            serde_path_to_error::deserialize(de).map_err(|e| ScenarioError::Json {
+                path: e.path().to_string(),
+                msg: e.into_inner().to_string(),
+            })?;
         s.validate()?;
         Ok(s)
     }
