@@ -312,7 +312,8 @@ impl<Tr: Trajectory> BatchSim<Tr> {
                 }
                 let crashed = c.status[l] != VehicleStatus::Flying
                     || !c.state.lane(l).is_finite()
-                    || !(term_l <= CRASH_POS_ERR_M);
+                    || !term_l.is_finite()
+                    || term_l > CRASH_POS_ERR_M;
                 // A diverged vehicle is scored by the crash threshold, never by NaN.
                 let term_l = if term_l.is_finite() {
                     term_l
@@ -418,7 +419,7 @@ mod tests {
         sim.step(25);
         sim.reset_measures();
         let mut probe = sim.clone();
-        let mut sums = vec![[0.0f64; 8]; 3];
+        let mut sums = [[0.0f64; 8]; 3];
         for k in 0..h {
             for (i, sum) in sums.iter_mut().enumerate() {
                 // Command terms at x_k.
