@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use crate::control::{CommandX4, Gains, GainsX4, ReferenceX4, se3_control};
 use crate::dynamics::{Model, StateX4, VehicleState};
-use crate::lanes::{LANES, V, gather, mask, norm3, splat};
+use crate::lanes::{LANES, V, mask, norm3, set_lane, splat};
 use crate::measures::{MeasureAccX4, PerfMeasures};
-use crate::traj::{ControlReference, FlatOutput, Trajectory};
+use crate::traj::{FlatOutput, PolyPiece, Trajectory};
 
 /// Position error beyond which a vehicle counts as crashed, m.
 pub const CRASH_POS_ERR_M: f64 = 5.0;
@@ -72,25 +72,39 @@ impl<Tr: Trajectory> Chunk<Tr> {
 
     #[inline]
     fn reference(&self, step: u64, dt_s: f64) -> ReferenceX4 {
-        let flats: [ControlReference; LANES] = std::array::from_fn(|l| match &self.traj[l] {
-            Some(tr) => tr.eval_control(self.t0_s[l] + step as f64 * dt_s),
-            None => ControlReference::default(),
-        });
-        let yaw: [[f64; 3]; LANES] = std::array::from_fn(|l| {
-            let f = &flats[l];
-            // cos/sin are costly; most references have zero yaw.
-            let (s, c) = if f.yaw_rad == 0.0 {
-                (0.0, 1.0)
-            } else {
-                f.yaw_rad.sin_cos()
-            };
-            [c, s, f.yaw_rate_rad_s]
-        });
-        let [cos_yaw, sin_yaw, yaw_rate] = gather(|l| yaw[l]);
+        let t: [f64; LANES] = std::array::from_fn(|l| self.t0_s[l] + step as f64 * dt_s);
+        let pieces: [Option<PolyPiece<'_>>; LANES] =
+            std::array::from_fn(|l| self.traj[l].as_ref().and_then(|tr| tr.poly_piece(t[l])));
+        // Polynomial lanes in SIMD (the same arithmetic as `PolyPiece::control_reference`),
+        // the others one by one.
+        let [x, y, z, yaw] = poly_lanes(&pieces);
+        let mut pos = [x[0], y[0], z[0]];
+        let mut vel = [x[1], y[1], z[1]];
+        let mut acc = [x[2], y[2], z[2]];
+        let mut yaw_ang = [yaw[0], yaw[1]];
+        for l in 0..LANES {
+            if pieces[l].is_none()
+                && let Some(tr) = &self.traj[l]
+            {
+                let f = tr.eval_control(t[l]);
+                set_lane(&mut pos, l, f.pos_world_m);
+                set_lane(&mut vel, l, f.vel_world_m_s);
+                set_lane(&mut acc, l, f.acc_world_m_s2);
+                set_lane(&mut yaw_ang, l, [f.yaw_rad, f.yaw_rate_rad_s]);
+            }
+        }
+        let [yaw_rad, yaw_rate] = yaw_ang;
+        // cos/sin are costly and most references have zero yaw.
+        let (cos_yaw, sin_yaw) = if yaw_rad.simd_eq(splat(0.0)).all() {
+            (splat(1.0), splat(0.0))
+        } else {
+            let sc = yaw_rad.to_array().map(f64::sin_cos);
+            (V::new(sc.map(|v| v.1)), V::new(sc.map(|v| v.0)))
+        };
         ReferenceX4 {
-            pos: gather(|l| flats[l].pos_world_m),
-            vel: gather(|l| flats[l].vel_world_m_s),
-            acc: gather(|l| flats[l].acc_world_m_s2),
+            pos,
+            vel,
+            acc,
             cos_yaw,
             sin_yaw,
             yaw_rate,
@@ -142,6 +156,27 @@ impl<Tr: Trajectory> Chunk<Tr> {
             self.window_steps += 1;
         }
     }
+}
+
+/// [`PolyPiece::control_reference`] of up to [`LANES`] pieces at once (empty lanes give zeros):
+/// value, first and second derivative of x, y, z and yaw.
+#[inline(always)]
+fn poly_lanes(pieces: &[Option<PolyPiece<'_>>; LANES]) -> [[V; 3]; 4] {
+    let t = V::new(std::array::from_fn(|l| pieces[l].map_or(0.0, |p| p.tau_s)));
+    let two = splat(2.0);
+    let axis = |a: usize| {
+        let (mut p, mut d1, mut d2) = (splat(0.0), splat(0.0), splat(0.0));
+        for j in (0..8).rev() {
+            let c = V::new(std::array::from_fn(|l| {
+                pieces[l].map_or(0.0, |p| p.coeffs[a][j])
+            }));
+            d2 = d2.mul_add(t, two * d1);
+            d1 = d1.mul_add(t, p);
+            p = p.mul_add(t, c);
+        }
+        [p, d1, d2]
+    };
+    [axis(0), axis(1), axis(2), axis(3)]
 }
 
 /// A batch of vehicles flown in closed loop with the SE(3) controller.

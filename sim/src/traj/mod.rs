@@ -34,6 +34,54 @@ pub trait Trajectory: Send + Sync + std::fmt::Debug {
     fn eval_control(&self, t_s: f64) -> ControlReference {
         ControlReference::from(&self.eval(t_s))
     }
+
+    /// For piecewise polynomials inside their time span: the active segment's coefficients and
+    /// the segment-local time, so the batched simulator can evaluate four vehicles' references
+    /// in SIMD lanes ([`PolyPiece::control_reference`] is the scalar form of the same
+    /// arithmetic). `None` (the default) means "use [`eval_control`](Self::eval_control)".
+    #[inline]
+    fn poly_piece(&self, _t_s: f64) -> Option<PolyPiece<'_>> {
+        None
+    }
+}
+
+/// One segment of a piecewise polynomial at a local time (see [`Trajectory::poly_piece`]).
+#[derive(Debug, Clone, Copy)]
+pub struct PolyPiece<'a> {
+    /// Ascending-power coefficients of x, y, z, yaw in physical segment-local time.
+    pub coeffs: &'a SegmentCoeffs,
+    pub tau_s: f64,
+}
+
+impl PolyPiece<'_> {
+    /// Position, velocity, acceleration (and yaw, yaw rate) by Horner's scheme with derivative
+    /// accumulators, with fused multiply-adds: p ← p τ + c_j, p' ← p' τ + p, p'' ← p'' τ + 2 p'.
+    #[inline]
+    pub fn control_reference(&self) -> ControlReference {
+        let t = self.tau_s;
+        let h = |c: &Poly7| {
+            let (mut p, mut d1, mut d2) = (0.0f64, 0.0f64, 0.0f64);
+            for &cj in c.iter().rev() {
+                d2 = d2.mul_add(t, 2.0 * d1);
+                d1 = d1.mul_add(t, p);
+                p = p.mul_add(t, cj);
+            }
+            [p, d1, d2]
+        };
+        let [x, y, z, yaw] = [
+            h(&self.coeffs[0]),
+            h(&self.coeffs[1]),
+            h(&self.coeffs[2]),
+            h(&self.coeffs[3]),
+        ];
+        ControlReference {
+            pos_world_m: [x[0], y[0], z[0]],
+            vel_world_m_s: [x[1], y[1], z[1]],
+            acc_world_m_s2: [x[2], y[2], z[2]],
+            yaw_rad: yaw[0],
+            yaw_rate_rad_s: yaw[1],
+        }
+    }
 }
 
 /// The subset of [`FlatOutput`] the SE(3) controller uses (RotorPy ignores jerk and snap).
@@ -99,6 +147,14 @@ impl Trajectory for AnyTrajectory {
             Self::Lissajous3D(t) => t.eval(t_s),
             Self::ZigZag(t) => t.eval(t_s),
             Self::Piecewise(t) => t.eval(t_s),
+        }
+    }
+
+    #[inline]
+    fn poly_piece(&self, t_s: f64) -> Option<PolyPiece<'_>> {
+        match self {
+            Self::Piecewise(t) => t.poly_piece(t_s),
+            _ => None,
         }
     }
 

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{ControlReference, FlatOutput, Trajectory};
+use super::{ControlReference, FlatOutput, PolyPiece, Trajectory};
 
 /// Coefficients per polynomial (degree 7).
 pub const NUM_COEFFS: usize = 8;
@@ -398,23 +398,24 @@ impl Trajectory for PiecewisePolynomial {
 
     #[inline]
     fn eval_control(&self, t_s: f64) -> ControlReference {
-        if t_s.is_nan() || t_s < 0.0 {
-            return ControlReference::from(&self.start);
+        match self.poly_piece(t_s) {
+            Some(piece) => piece.control_reference(),
+            None if t_s > self.total_duration_s() => ControlReference::from(&self.end),
+            None => ControlReference::from(&self.start),
         }
-        if t_s > self.total_duration_s() {
-            return ControlReference::from(&self.end);
+    }
+
+    #[inline]
+    fn poly_piece(&self, t_s: f64) -> Option<PolyPiece<'_>> {
+        // NaN and times outside [0, T] hold the end points (handled by `eval_control`).
+        if !(t_s >= 0.0 && t_s <= self.total_duration_s()) {
+            return None;
         }
         let i = self.segment_index(t_s);
-        let tau = t_s - self.knot_times_s[i];
-        let c = &self.coeffs[i];
-        let d = |axis: usize, k: usize| poly_derivative(&c[axis], k, tau);
-        ControlReference {
-            pos_world_m: [d(0, 0), d(1, 0), d(2, 0)],
-            vel_world_m_s: [d(0, 1), d(1, 1), d(2, 1)],
-            acc_world_m_s2: [d(0, 2), d(1, 2), d(2, 2)],
-            yaw_rad: d(3, 0),
-            yaw_rate_rad_s: d(3, 1),
-        }
+        Some(PolyPiece {
+            coeffs: &self.coeffs[i],
+            tau_s: t_s - self.knot_times_s[i],
+        })
     }
 }
 
@@ -444,6 +445,27 @@ mod tests {
             }
         }
         PiecewisePolynomial::new(vec![1.5, 0.75], vec![a, b]).unwrap()
+    }
+
+    #[test]
+    fn eval_control_matches_eval() {
+        let p = sample_poly();
+        for k in -10..=240 {
+            let t = k as f64 * 0.01;
+            let (f, c) = (p.eval(t), p.eval_control(t));
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * (1.0 + a.abs());
+            for a in 0..3 {
+                assert!(close(f.pos_world_m[a], c.pos_world_m[a]), "t {t} pos");
+                assert!(close(f.vel_world_m_s[a], c.vel_world_m_s[a]), "t {t} vel");
+                assert!(close(f.acc_world_m_s2[a], c.acc_world_m_s2[a]), "t {t} acc");
+            }
+            assert!(close(f.yaw_rad, c.yaw_rad) && close(f.yaw_rate_rad_s, c.yaw_rate_rad_s));
+            assert_eq!(
+                p.poly_piece(t).is_some(),
+                (0.0..=p.total_duration_s()).contains(&t)
+            );
+        }
+        assert!(p.poly_piece(f64::NAN).is_none());
     }
 
     #[test]

@@ -94,6 +94,16 @@ impl Trajectory for RandomPolynomial {
     fn duration_s(&self) -> Option<f64> {
         self.poly.duration_s()
     }
+
+    #[inline]
+    fn eval_control(&self, t_s: f64) -> super::ControlReference {
+        self.poly.eval_control(t_s)
+    }
+
+    #[inline]
+    fn poly_piece(&self, t_s: f64) -> Option<super::PolyPiece<'_>> {
+        self.poly.poly_piece(t_s)
+    }
 }
 
 impl From<RandomPolynomial> for PiecewisePolynomial {
