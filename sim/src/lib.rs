@@ -3,6 +3,8 @@
 pub mod batch;
 pub mod bench;
 pub mod control;
+pub mod datagen;
+pub mod dataset;
 pub mod dynamics;
 pub mod lanes;
 pub mod measures;

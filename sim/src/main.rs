@@ -8,6 +8,8 @@ use clap::{Parser, Subcommand};
 
 use taco_sim::bench::{BenchConfig, run_bench};
 use taco_sim::control::Gains;
+use taco_sim::datagen::DatagenConfig;
+use taco_sim::dataset::{DatagenJob, Shard, run_datagen};
 use taco_sim::dynamics::{Integrator, Model, VehicleState};
 use taco_sim::params::VehicleParams;
 use taco_sim::scenario::{Scenario, rollout_trace, trace_to_csv};
@@ -78,6 +80,38 @@ enum Cmd {
         #[command(flatten)]
         integ: IntegratorArgs,
     },
+    /// Generate a predictor dataset (g, o, τ̄, c): .npy files plus manifest.json.
+    Datagen {
+        /// Samples in the whole dataset (all shards together).
+        #[arg(long, default_value_t = 1_000_000)]
+        samples: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output folder (created).
+        #[arg(short, long)]
+        out: PathBuf,
+        /// This run's part of the dataset, i/n (e.g. a Kubernetes indexed Job or Slurm array index).
+        #[arg(long, default_value = "0/1", value_parser = Shard::parse)]
+        shard: Shard,
+        /// A JSON file with a full datagen config (defaults otherwise; see the manifest's `config`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Gain bounds, 8 comma-separated lo:hi pairs (kp_x … kΩ).
+        #[arg(long, value_delimiter = ',', num_args = 8, value_parser = parse_bounds)]
+        gain_bounds: Option<Vec<[f64; 2]>>,
+        /// Average speed range lo:hi, m/s.
+        #[arg(long, value_parser = parse_bounds)]
+        speed: Option<[f64; 2]>,
+        /// Samples sharing one trajectory.
+        #[arg(long)]
+        samples_per_trajectory: Option<u64>,
+        /// Consecutive samples sharing one initial state, differing only in gains (ranking sets).
+        #[arg(long)]
+        gains_per_state: Option<u64>,
+        /// Samples simulated at once.
+        #[arg(long, default_value_t = 65_536)]
+        block: u64,
+    },
     /// Solve a MinSnap trajectory through waypoints and write it as a uav_trajectories CSV.
     Minsnap {
         /// A waypoint x,y,z in metres (world frame); repeat the flag, at least twice.
@@ -104,6 +138,18 @@ enum Cmd {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+}
+
+fn parse_bounds(s: &str) -> Result<[f64; 2], String> {
+    let (a, b) = s
+        .split_once(':')
+        .ok_or_else(|| format!("`{s}`: expected lo:hi"))?;
+    let lo: f64 = a.trim().parse().map_err(|e| format!("`{a}`: {e}"))?;
+    let hi: f64 = b.trim().parse().map_err(|e| format!("`{b}`: {e}"))?;
+    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+        return Err(format!("`{s}`: need finite lo <= hi"));
+    }
+    Ok([lo, hi])
 }
 
 fn parse_point(s: &str) -> Result<[f64; 3], String> {
@@ -176,6 +222,65 @@ fn main() -> Result<()> {
                 substeps: integ.substeps,
             })?;
             println!("{report}");
+        }
+        Cmd::Datagen {
+            samples,
+            seed,
+            out,
+            shard,
+            config,
+            gain_bounds,
+            speed,
+            samples_per_trajectory,
+            gains_per_state,
+            block,
+        } => {
+            let mut cfg = match config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(&path)
+                        .with_context(|| format!("reading {}", path.display()))?;
+                    serde_json::from_str(&text)
+                        .with_context(|| format!("datagen config {}", path.display()))?
+                }
+                None => DatagenConfig::default(),
+            };
+            cfg.seed = seed;
+            if let Some(b) = gain_bounds {
+                cfg.gain_bounds = b.try_into().expect("clap enforces 8 pairs");
+            }
+            if let Some(s) = speed {
+                cfg.speed_m_s = s;
+            }
+            if let Some(k) = samples_per_trajectory {
+                cfg.samples_per_trajectory = k;
+            }
+            if let Some(k) = gains_per_state {
+                cfg.gains_per_state = k;
+                cfg.samples_per_trajectory = cfg.samples_per_trajectory.max(k).div_ceil(k) * k;
+            }
+            let job = DatagenJob {
+                config: cfg,
+                samples_total: samples,
+                shard,
+                out_dir: out,
+                block,
+                progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            let m = run_datagen(&job)?;
+            println!(
+                "{} samples (shard {}/{}, rows {}..{}) in {:.1} s = {:.0} samples/s, {} crashed ({:.1}%) -> {}",
+                m.samples,
+                m.shard.index,
+                m.shard.count,
+                m.first_sample,
+                m.first_sample + m.samples,
+                m.elapsed_s,
+                m.samples_per_s,
+                m.crashed,
+                100.0 * m.crashed as f64 / m.samples.max(1) as f64,
+                job.out_dir.display()
+            );
+            println!("checksum {}", m.checksum);
         }
         Cmd::Minsnap {
             waypoints,
