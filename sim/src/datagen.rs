@@ -123,7 +123,11 @@ impl DatagenConfig {
         if self.samples_per_trajectory == 0 {
             return Err("samples_per_trajectory must be >= 1".into());
         }
-        if self.gains_per_state == 0 || self.samples_per_trajectory % self.gains_per_state != 0 {
+        if self.gains_per_state == 0
+            || !self
+                .samples_per_trajectory
+                .is_multiple_of(self.gains_per_state)
+        {
             return Err("gains_per_state must be >= 1 and divide samples_per_trajectory".into());
         }
         let [s0, s1] = self.speed_m_s;
