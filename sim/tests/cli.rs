@@ -179,3 +179,96 @@ fn fly_bundled_figure8() {
     ]);
     assert!(!o.status.success());
 }
+
+fn read_npy_f32(path: &Path) -> (Vec<u64>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    let shape = npy.shape().to_vec();
+    (shape, npy.into_vec::<f32>().unwrap())
+}
+
+#[test]
+fn datagen_shards_concatenate_to_one_run() {
+    let whole = tmp("ds_whole");
+    let o = taco_sim(&[
+        "datagen",
+        "--samples",
+        "300",
+        "--seed",
+        "5",
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let parts: Vec<PathBuf> = (0..3)
+        .map(|i| {
+            let dir = tmp(&format!("ds_part{i}"));
+            let shard = format!("{i}/3");
+            let o = taco_sim(&[
+                "datagen",
+                "--samples",
+                "300",
+                "--seed",
+                "5",
+                "--shard",
+                &shard,
+                "--out",
+                dir.to_str().unwrap(),
+                "--block",
+                "37",
+            ]);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            dir
+        })
+        .collect();
+    for name in [
+        "gains.npy",
+        "obs.npy",
+        "lookahead.npy",
+        "pos_err.npy",
+        "measures.npy",
+    ] {
+        let (shape, all) = read_npy_f32(&whole.join(name));
+        assert_eq!(shape[0], 300);
+        let mut joined = Vec::new();
+        for p in &parts {
+            joined.extend(read_npy_f32(&p.join(name)).1);
+        }
+        assert_eq!(all, joined, "{name}: shards differ from the single run");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("manifest.json")).unwrap())
+            .unwrap();
+    assert_eq!(manifest["samples"], 300);
+    assert_eq!(manifest["config"]["seed"], 5);
+    assert_eq!(
+        manifest["files"]["lookahead.npy"]["shape"],
+        serde_json::json!([300, 21, 3])
+    );
+    let sha = manifest["files"]["gains.npy"]["sha256"].as_str().unwrap();
+    assert_eq!(
+        sha,
+        taco_sim::dataset::sha256_file(&whole.join("gains.npy")).unwrap()
+    );
+    // Bad requests are refused with the offending option named.
+    let o = taco_sim(&[
+        "datagen",
+        "--samples",
+        "10",
+        "--shard",
+        "3/3",
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("shard"));
+    let o = taco_sim(&[
+        "datagen",
+        "--samples",
+        "10",
+        "--speed",
+        "2:1",
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("lo <= hi"));
+}
