@@ -77,8 +77,14 @@ pub struct GainsX4 {
 }
 
 impl GainsX4 {
-    pub fn from_lanes(g: &[Gains; LANES]) -> Self {
-        let a: [V; 8] = gather(|l| g[l].to_array());
+    /// Lanes in the order of [`Gains::to_array`].
+    fn to_vector(self) -> [V; 8] {
+        let [px, py, pz] = self.kp;
+        let [vx, vy, vz] = self.kv;
+        [px, py, pz, vx, vy, vz, self.k_r, self.k_omega]
+    }
+
+    fn from_vector(a: [V; 8]) -> Self {
         Self {
             kp: [a[0], a[1], a[2]],
             kv: [a[3], a[4], a[5]],
@@ -87,38 +93,18 @@ impl GainsX4 {
         }
     }
 
+    pub fn from_lanes(g: &[Gains; LANES]) -> Self {
+        Self::from_vector(gather(|l| g[l].to_array()))
+    }
+
     pub fn lane(&self, l: usize) -> Gains {
-        let a = [
-            self.kp[0],
-            self.kp[1],
-            self.kp[2],
-            self.kv[0],
-            self.kv[1],
-            self.kv[2],
-            self.k_r,
-            self.k_omega,
-        ];
-        Gains::from_array(lane(&a, l))
+        Gains::from_array(lane(&self.to_vector(), l))
     }
 
     pub fn set_lane(&mut self, l: usize, g: &Gains) {
-        let mut a = [
-            self.kp[0],
-            self.kp[1],
-            self.kp[2],
-            self.kv[0],
-            self.kv[1],
-            self.kv[2],
-            self.k_r,
-            self.k_omega,
-        ];
+        let mut a = self.to_vector();
         set_lane(&mut a, l, g.to_array());
-        *self = Self {
-            kp: [a[0], a[1], a[2]],
-            kv: [a[3], a[4], a[5]],
-            k_r: a[6],
-            k_omega: a[7],
-        };
+        *self = Self::from_vector(a);
     }
 }
 
