@@ -1,0 +1,285 @@
+//! Model metadata (`X.json`, format `taco-model/1`) and its validation against the contract.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::contract::{
+    DT_S, FORMAT, FULL_INPUT_LAYOUT, HORIZON_STEPS, INPUT_NAME, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS,
+    NOTRAJ_INPUT_LAYOUT, NUM_GAINS, NUM_OUTPUTS, OUTPUT_NAME, OUTPUT_NAMES, QUATERNION_ORDER,
+};
+use crate::error::{MetadataError, ModelError, Result};
+
+/// Which predictor a model is: with the trajectory lookahead τ̄ or with the position error only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelKind {
+    /// F̂(g, o, τ̄): 81 inputs.
+    Full,
+    /// F̂(g, o, e): 21 inputs (τ̄ replaced by the current position error).
+    NoTraj,
+}
+
+impl ModelKind {
+    /// The metadata `name` of this kind.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Full => "full",
+            Self::NoTraj => "notraj",
+        }
+    }
+
+    /// Parses a metadata `name`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "full" => Some(Self::Full),
+            "notraj" => Some(Self::NoTraj),
+            _ => None,
+        }
+    }
+
+    /// The expected input layout (feature names, in order).
+    pub fn input_layout(self) -> &'static [&'static str] {
+        match self {
+            Self::Full => &FULL_INPUT_LAYOUT,
+            Self::NoTraj => &NOTRAJ_INPUT_LAYOUT,
+        }
+    }
+
+    /// Input width D.
+    pub fn input_dim(self) -> usize {
+        self.input_layout().len()
+    }
+}
+
+/// The metadata file of a model. Unknown extra keys are kept in `extra`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelMetadata {
+    pub format: String,
+    /// `"full"` or `"notraj"`; see [`ModelMetadata::kind`].
+    pub name: String,
+    /// The ONNX file, relative to the metadata file.
+    pub onnx: String,
+    pub input_name: String,
+    pub output_name: String,
+    pub input_dim: usize,
+    pub input_layout: Vec<String>,
+    pub output_names: Vec<String>,
+    pub output_units: Vec<String>,
+    /// [lo, hi] per gain, in the order of [`GAIN_NAMES`](crate::contract::GAIN_NAMES).
+    pub gain_bounds: Vec<[f64; 2]>,
+    pub default_cost_weights: Vec<f64>,
+    pub horizon_steps: u32,
+    pub dt_s: f64,
+    pub lookahead_points: usize,
+    pub lookahead_dt_s: f64,
+    pub quaternion_order: String,
+    pub crash_target_rule: String,
+    #[serde(default)]
+    pub dataset: serde_json::Value,
+    #[serde(default)]
+    pub validation: serde_json::Value,
+    #[serde(default)]
+    pub training: serde_json::Value,
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * b.abs().max(1.0)
+}
+
+fn mismatch(field: &'static str, expected: impl ToString, found: impl ToString) -> MetadataError {
+    MetadataError::Mismatch {
+        field,
+        expected: expected.to_string(),
+        found: found.to_string(),
+    }
+}
+
+/// First difference between two name lists, in words.
+fn names_diff(expected: &[&str], found: &[String]) -> Option<String> {
+    if found.len() != expected.len() {
+        return Some(format!(
+            "expected {} names, found {}",
+            expected.len(),
+            found.len()
+        ));
+    }
+    expected
+        .iter()
+        .zip(found)
+        .position(|(e, f)| e != f)
+        .map(|i| format!("entry {i} is {:?}, expected {:?}", found[i], expected[i]))
+}
+
+impl ModelMetadata {
+    /// Parses metadata JSON (without validating it; see [`ModelMetadata::validate`]).
+    /// `path` only names the source in errors.
+    pub fn from_json_str(json: &str, path: &Path) -> Result<Self> {
+        let de = &mut serde_json::Deserializer::from_str(json);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let field = e.path().to_string();
+            ModelError::Json {
+                path: path.to_path_buf(),
+                field,
+                message: e.into_inner().to_string(),
+            }
+        })
+    }
+
+    /// Reads, parses and validates a metadata file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let meta = Self::from_json_str(&text, path)?;
+        meta.validate().map_err(|source| ModelError::Metadata {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(meta)
+    }
+
+    /// The model kind named by `name`.
+    pub fn kind(&self) -> std::result::Result<ModelKind, MetadataError> {
+        ModelKind::from_name(&self.name).ok_or_else(|| MetadataError::UnknownName {
+            found: self.name.clone(),
+        })
+    }
+
+    /// Checks the metadata against the crate's contract; returns the model kind.
+    pub fn validate(&self) -> std::result::Result<ModelKind, MetadataError> {
+        if self.format != FORMAT {
+            return Err(MetadataError::Format {
+                expected: FORMAT,
+                found: self.format.clone(),
+            });
+        }
+        let kind = self.kind()?;
+        if self.onnx.trim().is_empty() {
+            return Err(MetadataError::OnnxPath {
+                detail: "empty path".into(),
+            });
+        }
+        if self.input_name != INPUT_NAME {
+            return Err(mismatch(
+                "input_name",
+                format!("{INPUT_NAME:?}"),
+                format!("{:?}", self.input_name),
+            ));
+        }
+        if self.output_name != OUTPUT_NAME {
+            return Err(mismatch(
+                "output_name",
+                format!("{OUTPUT_NAME:?}"),
+                format!("{:?}", self.output_name),
+            ));
+        }
+        let layout = kind.input_layout();
+        if self.input_dim != layout.len() {
+            return Err(mismatch("input_dim", layout.len(), self.input_dim));
+        }
+        if let Some(detail) = names_diff(layout, &self.input_layout) {
+            return Err(MetadataError::InputLayout { kind, detail });
+        }
+        if let Some(detail) = names_diff(&OUTPUT_NAMES, &self.output_names) {
+            return Err(MetadataError::OutputNames { detail });
+        }
+        if self.output_units.len() != NUM_OUTPUTS {
+            return Err(MetadataError::OutputUnits {
+                found: self.output_units.len(),
+            });
+        }
+        if self.horizon_steps != HORIZON_STEPS {
+            return Err(mismatch("horizon_steps", HORIZON_STEPS, self.horizon_steps));
+        }
+        if !close(self.dt_s, DT_S) {
+            return Err(mismatch("dt_s", DT_S, self.dt_s));
+        }
+        if self.lookahead_points != LOOKAHEAD_POINTS {
+            return Err(mismatch(
+                "lookahead_points",
+                LOOKAHEAD_POINTS,
+                self.lookahead_points,
+            ));
+        }
+        if !close(self.lookahead_dt_s, LOOKAHEAD_DT_S) {
+            return Err(mismatch(
+                "lookahead_dt_s",
+                LOOKAHEAD_DT_S,
+                self.lookahead_dt_s,
+            ));
+        }
+        if self.quaternion_order != QUATERNION_ORDER {
+            return Err(mismatch(
+                "quaternion_order",
+                format!("{QUATERNION_ORDER:?}"),
+                format!("{:?}", self.quaternion_order),
+            ));
+        }
+        if self.gain_bounds.len() != NUM_GAINS {
+            return Err(MetadataError::GainBounds {
+                detail: format!(
+                    "expected {NUM_GAINS} [lo, hi] pairs, found {}",
+                    self.gain_bounds.len()
+                ),
+            });
+        }
+        for (i, [lo, hi]) in self.gain_bounds.iter().copied().enumerate() {
+            let gain = crate::contract::GAIN_NAMES[i];
+            if !lo.is_finite() || !hi.is_finite() {
+                return Err(MetadataError::GainBounds {
+                    detail: format!("entry {i} ({gain}) is not finite: [{lo}, {hi}]"),
+                });
+            }
+            if lo > hi {
+                return Err(MetadataError::GainBounds {
+                    detail: format!("entry {i} ({gain}) has lo > hi: [{lo}, {hi}]"),
+                });
+            }
+        }
+        if self.default_cost_weights.len() != NUM_OUTPUTS {
+            return Err(MetadataError::CostWeights {
+                detail: format!(
+                    "expected {NUM_OUTPUTS} weights, found {}",
+                    self.default_cost_weights.len()
+                ),
+            });
+        }
+        if let Some(i) = self
+            .default_cost_weights
+            .iter()
+            .position(|w| !w.is_finite())
+        {
+            return Err(MetadataError::CostWeights {
+                detail: format!(
+                    "entry {i} ({}) is not finite: {}",
+                    OUTPUT_NAMES[i], self.default_cost_weights[i]
+                ),
+            });
+        }
+        Ok(kind)
+    }
+
+    /// Gain bounds as `(lo, hi)` pairs (valid metadata has exactly 8).
+    pub fn gain_bounds_array(&self) -> [(f64, f64); NUM_GAINS] {
+        std::array::from_fn(|i| {
+            let [lo, hi] = self.gain_bounds[i];
+            (lo, hi)
+        })
+    }
+
+    /// Default cost weights w (valid metadata has exactly 8).
+    pub fn default_weights(&self) -> [f64; NUM_OUTPUTS] {
+        std::array::from_fn(|i| self.default_cost_weights[i])
+    }
+
+    /// The ONNX file, resolved relative to the directory of the metadata file `json_path`.
+    pub fn onnx_path(&self, json_path: &Path) -> PathBuf {
+        let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
+        dir.join(&self.onnx)
+    }
+}

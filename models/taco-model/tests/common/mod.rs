@@ -1,0 +1,122 @@
+//! Shared test helpers: locating ONNX Runtime, fixtures and parity checks.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use taco_model::{Predictor, PredictorConfig};
+
+/// Version of the ONNX Runtime wheel `.ci/run` installs.
+pub const ORT_VERSION: &str = "1.32.0";
+
+pub fn manifest_dir() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn fixture(name: &str) -> PathBuf {
+    manifest_dir().join("tests/fixtures").join(name)
+}
+
+/// The ONNX Runtime library for tests. `$ORT_DYLIB_PATH`; outside CI also the copy `.ci/run`
+/// caches in `target/ort/`. Panics (fails the test) when neither is there: tests never pass
+/// silently without the runtime.
+pub fn ort_dylib() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        let p = PathBuf::from(p);
+        assert!(
+            p.is_file(),
+            "ORT_DYLIB_PATH={} does not name a file",
+            p.display()
+        );
+        return p;
+    }
+    let in_ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "false");
+    let cached = manifest_dir().join(format!(
+        "../../target/ort/onnxruntime-{ORT_VERSION}/onnxruntime/capi/libonnxruntime.so.{ORT_VERSION}"
+    ));
+    if !in_ci && cached.is_file() {
+        eprintln!(
+            "note: ORT_DYLIB_PATH is unset; using the cached {}",
+            cached.display()
+        );
+        return cached;
+    }
+    panic!(
+        "this test needs ONNX Runtime {ORT_VERSION}: set ORT_DYLIB_PATH to libonnxruntime.so.{ORT_VERSION} \
+         (PyPI wheel onnxruntime=={ORT_VERSION}; `bash .ci/run` downloads it into target/ort/){}",
+        if in_ci {
+            " — CI is set, so it must be provided"
+        } else {
+            ""
+        }
+    );
+}
+
+pub fn config() -> PredictorConfig {
+    PredictorConfig {
+        dylib_path: Some(ort_dylib()),
+        ..PredictorConfig::default()
+    }
+}
+
+pub fn load(json: &Path) -> Predictor {
+    Predictor::load_with(json, config())
+        .unwrap_or_else(|e| panic!("loading {}: {e}", json.display()))
+}
+
+#[derive(Debug, serde::Deserialize)]
+pub struct Parity {
+    pub model: String,
+    pub input_dim: usize,
+    pub inputs: Vec<Vec<f64>>,
+    pub outputs: Vec<Vec<f64>>,
+}
+
+pub fn read_parity(path: &Path) -> Parity {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("reading parity fixture {}: {e}", path.display()));
+    serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("parsing parity fixture {}: {e}", path.display()))
+}
+
+/// Tolerance of the parity checks: |ort − torch| ≤ 1e-5 · max(1, |torch|).
+pub const PARITY_TOL: f64 = 1e-5;
+
+/// Runs the fixture's inputs through `p` and compares with its (PyTorch) outputs; returns the
+/// largest scaled error.
+pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
+    let d = p.input_dim();
+    assert_eq!(parity.input_dim, d, "{what}: fixture input_dim");
+    assert_eq!(
+        Path::new(&parity.model).file_name(),
+        p.onnx_path().file_name(),
+        "{what}: the fixture was made for another ONNX file"
+    );
+    assert!(!parity.inputs.is_empty(), "{what}: fixture has no rows");
+    assert_eq!(
+        parity.inputs.len(),
+        parity.outputs.len(),
+        "{what}: fixture inputs/outputs rows"
+    );
+    let mut x = Vec::with_capacity(parity.inputs.len() * d);
+    for (i, row) in parity.inputs.iter().enumerate() {
+        assert_eq!(row.len(), d, "{what}: fixture input row {i} length");
+        x.extend(row.iter().map(|v| *v as f32));
+    }
+    let c = p
+        .predict(&x, parity.inputs.len())
+        .unwrap_or_else(|e| panic!("{what}: predict: {e}"));
+    let mut worst = 0.0f64;
+    for (i, (got, want)) in c.iter().zip(&parity.outputs).enumerate() {
+        assert_eq!(want.len(), 8, "{what}: fixture output row {i} length");
+        for (k, (g, w)) in got.iter().zip(want).enumerate() {
+            let err = (f64::from(*g) - w).abs() / w.abs().max(1.0);
+            assert!(
+                err <= PARITY_TOL,
+                "{what}: row {i}, output {k} ({}): ort {g} vs torch {w} (scaled error {err:.2e} > {PARITY_TOL:.0e})",
+                taco_model::OUTPUT_NAMES[k]
+            );
+            worst = worst.max(err);
+        }
+    }
+    worst
+}

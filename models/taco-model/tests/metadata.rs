@@ -1,0 +1,263 @@
+//! Metadata validation: every refusal case (no ONNX Runtime needed).
+
+use std::path::{Path, PathBuf};
+
+use serde_json::{Value, json};
+use taco_model::{MetadataError, ModelError, ModelKind, ModelMetadata, Predictor};
+
+mod common;
+
+fn base(name: &str) -> Value {
+    let text = std::fs::read_to_string(common::fixture(&format!("tiny_{name}.json"))).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn parse(v: &Value) -> Result<ModelMetadata, ModelError> {
+    ModelMetadata::from_json_str(&v.to_string(), Path::new("mutated.json"))
+}
+
+/// The validation error of a mutated tiny_full.json.
+fn refusal(mutate: impl FnOnce(&mut Value)) -> MetadataError {
+    let mut v = base("full");
+    mutate(&mut v);
+    let meta = parse(&v).expect("mutation keeps the JSON parseable");
+    meta.validate()
+        .expect_err("mutated metadata must be refused")
+}
+
+fn assert_field(e: &MetadataError, field: &str) {
+    assert_eq!(e.field(), field, "{e}");
+    assert!(
+        e.to_string().contains(field),
+        "message names the field: {e}"
+    );
+}
+
+#[test]
+fn fixtures_validate() {
+    for (name, kind) in [("full", ModelKind::Full), ("notraj", ModelKind::NoTraj)] {
+        let m = ModelMetadata::from_file(common::fixture(&format!("tiny_{name}.json"))).unwrap();
+        assert_eq!(m.validate(), Ok(kind));
+        assert_eq!(m.input_dim, kind.input_dim());
+        assert_eq!(m.default_weights().len(), 8);
+        assert_eq!(m.gain_bounds_array()[6], (200.0, 600.0));
+    }
+}
+
+#[test]
+fn extra_keys_are_allowed() {
+    let mut v = base("full");
+    v["something_new"] = json!({"a": 1});
+    let m = parse(&v).unwrap();
+    assert_eq!(m.validate(), Ok(ModelKind::Full));
+    assert_eq!(m.extra["something_new"], json!({"a": 1}));
+}
+
+#[test]
+fn wrong_format_tag() {
+    let e = refusal(|v| v["format"] = json!("taco-model/2"));
+    assert_field(&e, "format");
+    assert!(matches!(e, MetadataError::Format { found, .. } if found == "taco-model/2"));
+}
+
+#[test]
+fn unknown_name() {
+    let e = refusal(|v| v["name"] = json!("fancy"));
+    assert_field(&e, "name");
+    assert!(matches!(e, MetadataError::UnknownName { found } if found == "fancy"));
+}
+
+#[test]
+fn input_layout_mismatch() {
+    // Two entries swapped.
+    let e = refusal(|v| v["input_layout"].as_array_mut().unwrap().swap(18, 19));
+    assert_field(&e, "input_layout");
+    assert!(e.to_string().contains("entry 18"), "{e}");
+    // One entry missing (input_dim kept at 81).
+    let e = refusal(|v| {
+        v["input_layout"].as_array_mut().unwrap().pop();
+    });
+    assert!(
+        matches!(&e, MetadataError::InputLayout { kind: ModelKind::Full, detail } if detail.contains("found 80")),
+        "{e}"
+    );
+    // A No-Traj layout under the name "full".
+    let notraj = base("notraj");
+    let e = refusal(|v| {
+        v["input_layout"] = notraj["input_layout"].clone();
+        v["input_dim"] = json!(81);
+    });
+    assert_field(&e, "input_layout");
+    // A Full layout under the name "notraj".
+    let full = base("full");
+    let mut v = base("notraj");
+    v["input_layout"] = full["input_layout"].clone();
+    let e = parse(&v).unwrap().validate().unwrap_err();
+    assert!(
+        matches!(&e, MetadataError::InputLayout { kind: ModelKind::NoTraj, detail } if detail.contains("found 81")),
+        "{e}"
+    );
+    v["input_dim"] = json!(81);
+    let e = parse(&v).unwrap().validate().unwrap_err();
+    assert_field(&e, "input_dim");
+}
+
+#[test]
+fn input_dim_mismatch() {
+    let e = refusal(|v| v["input_dim"] = json!(80));
+    assert_field(&e, "input_dim");
+    assert_eq!(
+        e,
+        MetadataError::Mismatch {
+            field: "input_dim",
+            expected: "81".into(),
+            found: "80".into()
+        }
+    );
+}
+
+#[test]
+fn output_names_mismatch() {
+    let e = refusal(|v| v["output_names"][5] = json!("mean_thrust"));
+    assert_field(&e, "output_names");
+    assert!(e.to_string().contains("entry 5"), "{e}");
+    let e = refusal(|v| {
+        v["output_names"].as_array_mut().unwrap().pop();
+    });
+    assert_field(&e, "output_names");
+    let e = refusal(|v| {
+        v["output_units"].as_array_mut().unwrap().pop();
+    });
+    assert_field(&e, "output_units");
+}
+
+#[test]
+fn tensor_names_must_be_the_contract_names() {
+    let e = refusal(|v| v["input_name"] = json!("input"));
+    assert_field(&e, "input_name");
+    let e = refusal(|v| v["output_name"] = json!("y"));
+    assert_field(&e, "output_name");
+}
+
+#[test]
+fn horizon_and_lookahead_mismatch() {
+    for (field, value) in [
+        ("lookahead_points", json!(20)),
+        ("lookahead_dt_s", json!(0.1)),
+        ("horizon_steps", json!(50)),
+        ("dt_s", json!(0.005)),
+        ("quaternion_order", json!("wxyz")),
+    ] {
+        let e = refusal(|v| v[field] = value.clone());
+        assert_field(&e, field);
+        assert!(matches!(e, MetadataError::Mismatch { .. }), "{e}");
+    }
+    // Float fields compare with a tolerance, not bit-exactly.
+    let mut v = base("full");
+    v["dt_s"] = json!(0.01 + 1e-15);
+    assert!(parse(&v).unwrap().validate().is_ok());
+}
+
+#[test]
+fn bad_gain_bounds() {
+    let e = refusal(|v| v["gain_bounds"][2] = json!([30.0, 0.5]));
+    assert_field(&e, "gain_bounds");
+    assert!(
+        e.to_string().contains("kp_z") && e.to_string().contains("lo > hi"),
+        "{e}"
+    );
+    let e = refusal(|v| {
+        v["gain_bounds"].as_array_mut().unwrap().pop();
+    });
+    assert_field(&e, "gain_bounds");
+    // Non-finite values cannot be written in JSON: built in Rust they are refused...
+    let mut m = parse(&base("full")).unwrap();
+    m.gain_bounds[7][1] = f64::INFINITY;
+    let e = m.validate().unwrap_err();
+    assert_field(&e, "gain_bounds");
+    assert!(
+        e.to_string().contains("kOmega") && e.to_string().contains("not finite"),
+        "{e}"
+    );
+    m.gain_bounds[7] = [f64::NAN, 60.0];
+    assert_field(&m.validate().unwrap_err(), "gain_bounds");
+    // ...and in a file (Python's json.dump writes NaN / Infinity) the parse error names the field.
+    let text = base("full")
+        .to_string()
+        .replacen("[200.0,600.0]", "[NaN,600.0]", 1);
+    assert!(text.contains("NaN"));
+    let e = ModelMetadata::from_json_str(&text, Path::new("nan.json")).unwrap_err();
+    match &e {
+        ModelError::Json { field, .. } => assert!(field.starts_with("gain_bounds"), "{e}"),
+        e => panic!("expected a JSON error, got {e}"),
+    }
+}
+
+#[test]
+fn bad_default_weights() {
+    let e = refusal(|v| {
+        v["default_cost_weights"]
+            .as_array_mut()
+            .unwrap()
+            .push(json!(1.0));
+    });
+    assert_field(&e, "default_cost_weights");
+    let mut m = parse(&base("full")).unwrap();
+    m.default_cost_weights[3] = f64::NAN;
+    let e = m.validate().unwrap_err();
+    assert_field(&e, "default_cost_weights");
+    assert!(e.to_string().contains("mean_vel_err_m_s"), "{e}");
+    let mut v = base("full");
+    v["default_cost_weights"][0] = json!("one");
+    match parse(&v).unwrap_err() {
+        ModelError::Json { field, .. } => assert_eq!(field, "default_cost_weights[0]"),
+        e => panic!("expected a JSON error, got {e}"),
+    }
+}
+
+#[test]
+fn missing_field_is_named() {
+    let mut v = base("full");
+    v.as_object_mut().unwrap().remove("horizon_steps");
+    let e = parse(&v).unwrap_err();
+    assert!(
+        matches!(&e, ModelError::Json { message, .. } if message.contains("horizon_steps")),
+        "{e}"
+    );
+    let e = refusal(|v| v["onnx"] = json!(""));
+    assert_field(&e, "onnx");
+}
+
+fn tmp_json(name: &str, v: &Value) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("taco-model-metadata");
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join(name);
+    std::fs::write(&p, v.to_string()).unwrap();
+    p
+}
+
+/// `Predictor::load` refuses bad metadata before touching ONNX Runtime.
+#[test]
+fn load_refuses_bad_metadata_files() {
+    let mut v = base("full");
+    v["lookahead_points"] = json!(11);
+    let p = tmp_json("bad_lookahead.json", &v);
+    match Predictor::load(&p).unwrap_err() {
+        ModelError::Metadata { path, source } => {
+            assert_eq!(path, p);
+            assert_field(&source, "lookahead_points");
+        }
+        e => panic!("expected a metadata error, got {e}"),
+    }
+    // A missing ONNX file is an I/O error naming it.
+    let v = base("full");
+    let p = tmp_json("tiny_full.json", &v); // "onnx": "tiny_full.onnx" is not in the tmp dir
+    match Predictor::load(&p).unwrap_err() {
+        ModelError::Io { path, .. } => assert!(path.ends_with("tiny_full.onnx"), "{path:?}"),
+        e => panic!("expected an I/O error, got {e}"),
+    }
+    match Predictor::load(Path::new("/nonexistent/model.json")).unwrap_err() {
+        ModelError::Io { path, .. } => assert_eq!(path, Path::new("/nonexistent/model.json")),
+        e => panic!("expected an I/O error, got {e}"),
+    }
+}

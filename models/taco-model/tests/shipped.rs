@@ -1,0 +1,117 @@
+//! Parity of the shipped models (models/{full,notraj}.json + models/fixtures/*_parity.json)
+//! with their PyTorch outputs.
+//!
+//! Until the trained models land, a missing model is reported and the test passes. A model
+//! that exists (json or onnx) must load and match its fixture, or the test fails.
+//! Set `REQUIRE_SHIPPED` to `true` once both models are committed.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::{Value, json};
+
+mod common;
+
+const REQUIRE_SHIPPED: bool = false;
+
+/// Checks every shipped model present in `dir`; returns how many were checked.
+fn check_shipped(dir: &Path, require: bool) -> usize {
+    let mut checked = 0;
+    for name in ["full", "notraj"] {
+        let json = dir.join(format!("{name}.json"));
+        let onnx = dir.join(format!("{name}.onnx"));
+        let fixture = dir.join(format!("fixtures/{name}_parity.json"));
+        if !json.exists() && !onnx.exists() {
+            assert!(!require, "shipped model {} is missing", json.display());
+            eprintln!(
+                "NOTICE: shipped model {} not present yet: parity check skipped",
+                json.display()
+            );
+            continue;
+        }
+        assert!(
+            json.is_file(),
+            "{} exists but its metadata {} does not",
+            onnx.display(),
+            json.display()
+        );
+        assert!(
+            fixture.is_file(),
+            "shipped model {} exists but its parity fixture {} is missing",
+            json.display(),
+            fixture.display()
+        );
+        let mut p = common::load(&json);
+        assert_eq!(p.kind().name(), name, "{}: metadata name", json.display());
+        let parity = common::read_parity(&fixture);
+        let worst = common::check_parity(&mut p, &parity, &format!("shipped {name}"));
+        eprintln!(
+            "shipped {name}: {} rows, worst scaled error {worst:.2e}",
+            parity.inputs.len()
+        );
+        checked += 1;
+    }
+    checked
+}
+
+#[test]
+fn shipped_models_match_pytorch() {
+    let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
+    eprintln!("shipped models checked: {n}/2");
+}
+
+/// A models/ look-alike built from the tiny fixtures, in a temp dir.
+fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("taco-model-shipped-{tag}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("fixtures")).unwrap();
+    for name in ["full", "notraj"] {
+        std::fs::copy(
+            common::fixture(&format!("tiny_{name}.onnx")),
+            dir.join(format!("{name}.onnx")),
+        )
+        .unwrap();
+        let read = |f: &str| -> Value {
+            serde_json::from_str(&std::fs::read_to_string(common::fixture(f)).unwrap()).unwrap()
+        };
+        let mut meta = read(&format!("tiny_{name}.json"));
+        meta["onnx"] = json!(format!("{name}.onnx"));
+        std::fs::write(dir.join(format!("{name}.json")), meta.to_string()).unwrap();
+        if with_fixture {
+            let mut parity = read(&format!("tiny_{name}_parity.json"));
+            parity["model"] = json!(format!("{name}.onnx"));
+            let v = parity["outputs"][5][2].as_f64().unwrap();
+            parity["outputs"][5][2] = json!(v + perturb);
+            std::fs::write(
+                dir.join(format!("fixtures/{name}_parity.json")),
+                parity.to_string(),
+            )
+            .unwrap();
+        }
+    }
+    dir
+}
+
+#[test]
+fn shipped_check_passes_on_a_complete_dir() {
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 2);
+}
+
+#[test]
+#[should_panic(expected = "parity fixture")]
+fn shipped_check_fails_without_fixture() {
+    check_shipped(&fake_models_dir("nofixture", false, 0.0), false);
+}
+
+#[test]
+#[should_panic(expected = "scaled error")]
+fn shipped_check_fails_on_mismatch() {
+    check_shipped(&fake_models_dir("mismatch", true, 1e-3), false);
+}
+
+#[test]
+#[should_panic(expected = "is missing")]
+fn shipped_check_can_be_made_mandatory() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("taco-model-shipped-empty");
+    std::fs::create_dir_all(&dir).unwrap();
+    check_shipped(&dir, true);
+}

@@ -1,0 +1,542 @@
+//! The `taco.v1` API: generated wire types ([`pb`]) and all conversions between them and the
+//! domain types of `taco-sim` / `taco-tuner`. Wire types never leave this crate's users'
+//! service layer: conversions destructure every field and fail with a [`ConversionError`] that
+//! names the field path (e.g. `vehicles[3].state.attitude`).
+
+use std::sync::Arc;
+
+use taco_sim::control::Gains;
+use taco_sim::datagen::LOOKAHEAD_POINTS;
+use taco_sim::traj::PiecewisePolynomial;
+use taco_tuner::{Observation, Reference, VehicleQuery};
+
+/// Generated code for `taco.v1`.
+pub mod pb {
+    #![allow(clippy::all, missing_docs)]
+    tonic::include_proto!("taco.v1");
+    /// Encoded descriptor set, for gRPC reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("taco_descriptor");
+}
+
+/// Largest accepted `vehicle_id`, bytes.
+pub const MAX_VEHICLE_ID_BYTES: usize = 128;
+/// Largest accepted trajectory, pieces.
+pub const MAX_PIECES: usize = 4096;
+/// Largest accepted |coordinate| of a position or lookahead point, m.
+pub const MAX_ABS_POSITION_M: f64 = 1.0e4;
+
+/// A wire message that does not describe a valid domain value.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("invalid `{field}`: {msg}")]
+pub struct ConversionError {
+    /// Path of the offending field, e.g. `vehicles[3].state.attitude`.
+    pub field: String,
+    pub msg: String,
+}
+
+impl ConversionError {
+    fn new(field: impl Into<String>, msg: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            msg: msg.into(),
+        }
+    }
+
+    /// Prefixes the field path with `outer` (`outer.field`).
+    pub fn under(mut self, outer: &str) -> Self {
+        self.field = if self.field.is_empty() {
+            outer.to_string()
+        } else {
+            format!("{outer}.{}", self.field)
+        };
+        self
+    }
+}
+
+type Result<T> = std::result::Result<T, ConversionError>;
+
+fn required<T>(v: Option<T>, field: &str) -> Result<T> {
+    v.ok_or_else(|| ConversionError::new(field, "required"))
+}
+
+fn finite(v: f64, field: &str) -> Result<f64> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(ConversionError::new(
+            field,
+            format!("must be finite, got {v}"),
+        ))
+    }
+}
+
+fn vec3(v: Option<pb::Vec3>, field: &str, max_abs: f64) -> Result<[f64; 3]> {
+    let pb::Vec3 { x, y, z } = required(v, field)?;
+    let out = [
+        finite(x, &format!("{field}.x"))?,
+        finite(y, &format!("{field}.y"))?,
+        finite(z, &format!("{field}.z"))?,
+    ];
+    for (c, name) in out.iter().zip(["x", "y", "z"]) {
+        if c.abs() > max_abs {
+            return Err(ConversionError::new(
+                format!("{field}.{name}"),
+                format!("|{c}| exceeds {max_abs}"),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// Quaternion, required to be unit within 1e-3 (then renormalised).
+fn quaternion(q: Option<pb::Quaternion>, field: &str) -> Result<[f64; 4]> {
+    let pb::Quaternion { x, y, z, w } = required(q, field)?;
+    let q = [x, y, z, w];
+    for (c, name) in q.iter().zip(["x", "y", "z", "w"]) {
+        finite(*c, &format!("{field}.{name}"))?;
+    }
+    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+    if (n - 1.0).abs() > 1e-3 {
+        return Err(ConversionError::new(
+            field,
+            format!("must be a unit quaternion (x, y, z, w), norm is {n}"),
+        ));
+    }
+    Ok(q.map(|c| c / n))
+}
+
+/// Wire gains → domain gains (finite, ≥ 0; the server checks the model's bounds).
+pub fn gains_from_pb(g: Option<pb::Gains>, field: &str) -> Result<Gains> {
+    let pb::Gains {
+        kp_x,
+        kp_y,
+        kp_z,
+        kv_x,
+        kv_y,
+        kv_z,
+        k_r,
+        k_omega,
+    } = required(g, field)?;
+    let vals = [kp_x, kp_y, kp_z, kv_x, kv_y, kv_z, k_r, k_omega];
+    const NAMES: [&str; 8] = [
+        "kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "k_r", "k_omega",
+    ];
+    for (v, name) in vals.iter().zip(NAMES) {
+        if !(v.is_finite() && *v >= 0.0) {
+            return Err(ConversionError::new(
+                format!("{field}.{name}"),
+                format!("must be finite and >= 0, got {v}"),
+            ));
+        }
+    }
+    Ok(Gains::from_array(vals))
+}
+
+pub fn gains_to_pb(g: &Gains) -> pb::Gains {
+    let [kp_x, kp_y, kp_z, kv_x, kv_y, kv_z, k_r, k_omega] = g.to_array();
+    pb::Gains {
+        kp_x,
+        kp_y,
+        kp_z,
+        kv_x,
+        kv_y,
+        kv_z,
+        k_r,
+        k_omega,
+    }
+}
+
+pub fn measures_to_pb(c: &[f32; 8]) -> pb::PerformanceMeasures {
+    let [a, b, cc, d, e, f, g, h] = c.map(f64::from);
+    pb::PerformanceMeasures {
+        mean_abs_pos_err_x_m: a,
+        mean_abs_pos_err_y_m: b,
+        mean_abs_pos_err_z_m: cc,
+        mean_vel_err_m_s: d,
+        mean_body_rate_rad_s: e,
+        mean_thrust_n: f,
+        mean_moment_nm: g,
+        terminal_pos_err_m: h,
+    }
+}
+
+/// Cost weights: exactly 8 finite numbers ≥ 0.
+pub fn weights_from_pb(w: Option<pb::CostWeights>, field: &str) -> Result<Option<[f64; 8]>> {
+    let Some(pb::CostWeights { values }) = w else {
+        return Ok(None);
+    };
+    let arr: [f64; 8] = values.try_into().map_err(|v: Vec<f64>| {
+        ConversionError::new(
+            format!("{field}.values"),
+            format!("expected 8 weights, got {}", v.len()),
+        )
+    })?;
+    for (k, v) in arr.iter().enumerate() {
+        if !(v.is_finite() && *v >= 0.0) {
+            return Err(ConversionError::new(
+                format!("{field}.values[{k}]"),
+                format!("must be finite and >= 0, got {v}"),
+            ));
+        }
+    }
+    Ok(Some(arr))
+}
+
+pub fn weights_to_pb(w: &[f64; 8]) -> pb::CostWeights {
+    pb::CostWeights { values: w.to_vec() }
+}
+
+fn observation(s: Option<pb::VehicleState>, field: &str) -> Result<Observation> {
+    let pb::VehicleState {
+        velocity_world_m_s,
+        attitude,
+        body_rates_body_rad_s,
+        position_world_m,
+    } = required(s, field)?;
+    Ok(Observation {
+        vel_world_m_s: vec3(
+            velocity_world_m_s,
+            &format!("{field}.velocity_world_m_s"),
+            1e3,
+        )?,
+        quat_xyzw: quaternion(attitude, &format!("{field}.attitude"))?,
+        omega_body_rad_s: vec3(
+            body_rates_body_rad_s,
+            &format!("{field}.body_rates_body_rad_s"),
+            1e4,
+        )?,
+        pos_world_m: match position_world_m {
+            Some(p) => Some(vec3(
+                Some(p),
+                &format!("{field}.position_world_m"),
+                MAX_ABS_POSITION_M,
+            )?),
+            None => None,
+        },
+    })
+}
+
+/// Wire piecewise polynomial → domain (1 … [`MAX_PIECES`] pieces of 8 coefficients per axis).
+pub fn polynomial_from_pb(
+    p: Option<pb::PiecewisePolynomial>,
+    field: &str,
+) -> Result<PiecewisePolynomial> {
+    let pb::PiecewisePolynomial { pieces } = required(p, field)?;
+    if pieces.is_empty() || pieces.len() > MAX_PIECES {
+        return Err(ConversionError::new(
+            format!("{field}.pieces"),
+            format!("need 1 to {MAX_PIECES} pieces, got {}", pieces.len()),
+        ));
+    }
+    let mut durations = Vec::with_capacity(pieces.len());
+    let mut coeffs = Vec::with_capacity(pieces.len());
+    for (i, piece) in pieces.into_iter().enumerate() {
+        let f = format!("{field}.pieces[{i}]");
+        let pb::PolynomialPiece {
+            duration_s,
+            x,
+            y,
+            z,
+            yaw,
+        } = piece;
+        if !(duration_s.is_finite() && duration_s > 0.0) {
+            return Err(ConversionError::new(
+                format!("{f}.duration_s"),
+                format!("must be finite and > 0, got {duration_s}"),
+            ));
+        }
+        let axis = |v: Vec<f64>, name: &str| -> Result<[f64; 8]> {
+            let a: [f64; 8] = v.try_into().map_err(|v: Vec<f64>| {
+                ConversionError::new(
+                    format!("{f}.{name}"),
+                    format!("expected 8 coefficients, got {}", v.len()),
+                )
+            })?;
+            if let Some(k) = a.iter().position(|c| !c.is_finite()) {
+                return Err(ConversionError::new(
+                    format!("{f}.{name}[{k}]"),
+                    "must be finite",
+                ));
+            }
+            Ok(a)
+        };
+        coeffs.push([
+            axis(x, "x")?,
+            axis(y, "y")?,
+            axis(z, "z")?,
+            axis(yaw, "yaw")?,
+        ]);
+        durations.push(duration_s);
+    }
+    PiecewisePolynomial::new(durations, coeffs)
+        .map_err(|e| ConversionError::new(field, e.to_string()))
+}
+
+/// Domain piecewise polynomial → wire.
+pub fn polynomial_to_pb(p: &PiecewisePolynomial) -> pb::PiecewisePolynomial {
+    pb::PiecewisePolynomial {
+        pieces: p
+            .durations_s()
+            .iter()
+            .zip(p.coeffs())
+            .map(|(d, [x, y, z, yaw])| pb::PolynomialPiece {
+                duration_s: *d,
+                x: x.to_vec(),
+                y: y.to_vec(),
+                z: z.to_vec(),
+                yaw: yaw.to_vec(),
+            })
+            .collect(),
+    }
+}
+
+fn lookahead(l: pb::Lookahead, field: &str) -> Result<[[f64; 3]; LOOKAHEAD_POINTS]> {
+    let pb::Lookahead {
+        relative_position_m,
+    } = l;
+    if relative_position_m.len() != LOOKAHEAD_POINTS {
+        return Err(ConversionError::new(
+            format!("{field}.relative_position_m"),
+            format!(
+                "expected {LOOKAHEAD_POINTS} points (t … t + 1 s every 0.05 s), got {}",
+                relative_position_m.len()
+            ),
+        ));
+    }
+    let mut out = [[0.0; 3]; LOOKAHEAD_POINTS];
+    for (k, p) in relative_position_m.into_iter().enumerate() {
+        out[k] = vec3(
+            Some(p),
+            &format!("{field}.relative_position_m[{k}]"),
+            MAX_ABS_POSITION_M,
+        )?;
+    }
+    Ok(out)
+}
+
+/// The `reference` oneof of a query or prediction row.
+fn reference(
+    lookahead_pb: Option<pb::Lookahead>,
+    trajectory: Option<pb::TrajectoryReference>,
+    field: &str,
+) -> Result<Reference> {
+    match (lookahead_pb, trajectory) {
+        (Some(l), None) => Ok(Reference::Lookahead(lookahead(
+            l,
+            &format!("{field}lookahead"),
+        )?)),
+        (None, Some(pb::TrajectoryReference { trajectory, time_s })) => {
+            let f = format!("{field}trajectory");
+            let poly = polynomial_from_pb(trajectory, &format!("{f}.trajectory"))?;
+            if !(time_s.is_finite() && time_s >= 0.0) {
+                return Err(ConversionError::new(
+                    format!("{f}.time_s"),
+                    format!("must be finite and >= 0, got {time_s}"),
+                ));
+            }
+            Ok(Reference::Trajectory {
+                trajectory: Arc::new(poly),
+                t_s: time_s,
+            })
+        }
+        (None, None) => Err(ConversionError::new(
+            format!("{field}reference"),
+            "one of `lookahead` or `trajectory` is required",
+        )),
+        (Some(_), Some(_)) => unreachable!("a oneof holds one value"),
+    }
+}
+
+fn split_vq(
+    r: Option<pb::vehicle_query::Reference>,
+) -> (Option<pb::Lookahead>, Option<pb::TrajectoryReference>) {
+    match r {
+        Some(pb::vehicle_query::Reference::Lookahead(l)) => (Some(l), None),
+        Some(pb::vehicle_query::Reference::Trajectory(t)) => (None, Some(t)),
+        None => (None, None),
+    }
+}
+
+fn split_row(
+    r: Option<pb::prediction_row::Reference>,
+) -> (Option<pb::Lookahead>, Option<pb::TrajectoryReference>) {
+    match r {
+        Some(pb::prediction_row::Reference::Lookahead(l)) => (Some(l), None),
+        Some(pb::prediction_row::Reference::Trajectory(t)) => (None, Some(t)),
+        None => (None, None),
+    }
+}
+
+/// Wire query → domain query.
+pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
+    let pb::VehicleQuery {
+        vehicle_id,
+        state,
+        reference: r,
+        weights,
+    } = q;
+    if vehicle_id.len() > MAX_VEHICLE_ID_BYTES {
+        return Err(ConversionError::new(
+            "vehicle_id",
+            format!("longer than {MAX_VEHICLE_ID_BYTES} bytes"),
+        ));
+    }
+    let obs = observation(state, "state")?;
+    let (l, t) = split_vq(r);
+    let reference = reference(l, t, "")?;
+    Ok(VehicleQuery {
+        vehicle_id,
+        obs,
+        reference,
+        weights: weights_from_pb(weights, "weights")?,
+    })
+}
+
+/// A prediction row: gains plus a query without id or weights.
+pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQuery)> {
+    let pb::PredictionRow {
+        gains,
+        state,
+        reference: rf,
+    } = r;
+    let g = gains_from_pb(gains, "gains")?;
+    let obs = observation(state, "state")?;
+    let (l, t) = split_row(rf);
+    Ok((
+        g,
+        VehicleQuery {
+            vehicle_id: String::new(),
+            obs,
+            reference: reference(l, t, "")?,
+            weights: None,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v3(x: f64, y: f64, z: f64) -> Option<pb::Vec3> {
+        Some(pb::Vec3 { x, y, z })
+    }
+
+    fn good_query() -> pb::VehicleQuery {
+        pb::VehicleQuery {
+            vehicle_id: "cf1".into(),
+            state: Some(pb::VehicleState {
+                velocity_world_m_s: v3(0.1, 0.0, 0.0),
+                attitude: Some(pb::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+                body_rates_body_rad_s: v3(0.0, 0.0, 0.0),
+                position_world_m: None,
+            }),
+            reference: Some(pb::vehicle_query::Reference::Lookahead(pb::Lookahead {
+                relative_position_m: (0..21)
+                    .map(|k| pb::Vec3 {
+                        x: 0.05 * k as f64,
+                        y: 0.0,
+                        z: 0.0,
+                    })
+                    .collect(),
+            })),
+            weights: None,
+        }
+    }
+
+    #[test]
+    fn good_query_converts() {
+        let q = vehicle_query_from_pb(good_query()).unwrap();
+        assert_eq!(q.vehicle_id, "cf1");
+        match q.reference {
+            Reference::Lookahead(l) => assert_eq!(l[20][0], 1.0),
+            _ => panic!(),
+        }
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let field = |q: pb::VehicleQuery| vehicle_query_from_pb(q).unwrap_err().field;
+        let mut q = good_query();
+        q.state.as_mut().unwrap().attitude = Some(pb::Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 2.0,
+        });
+        assert_eq!(field(q), "state.attitude");
+        let mut q = good_query();
+        q.state.as_mut().unwrap().velocity_world_m_s = v3(0.0, f64::NAN, 0.0);
+        assert_eq!(field(q), "state.velocity_world_m_s.y");
+        let mut q = good_query();
+        q.state.as_mut().unwrap().body_rates_body_rad_s = None;
+        assert_eq!(field(q), "state.body_rates_body_rad_s");
+        let mut q = good_query();
+        if let Some(pb::vehicle_query::Reference::Lookahead(l)) = &mut q.reference {
+            l.relative_position_m.pop();
+        }
+        assert_eq!(field(q), "lookahead.relative_position_m");
+        let mut q = good_query();
+        q.reference = None;
+        assert_eq!(field(q), "reference");
+        let mut q = good_query();
+        q.weights = Some(pb::CostWeights {
+            values: vec![1.0; 7],
+        });
+        assert_eq!(field(q), "weights.values");
+        let mut q = good_query();
+        q.weights = Some(pb::CostWeights {
+            values: vec![1.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        });
+        assert_eq!(field(q), "weights.values[2]");
+        let mut q = good_query();
+        q.vehicle_id = "x".repeat(200);
+        assert_eq!(field(q), "vehicle_id");
+        let mut q = good_query();
+        q.reference = Some(pb::vehicle_query::Reference::Trajectory(
+            pb::TrajectoryReference {
+                trajectory: Some(pb::PiecewisePolynomial {
+                    pieces: vec![pb::PolynomialPiece {
+                        duration_s: 1.0,
+                        x: vec![0.0; 8],
+                        y: vec![0.0; 7],
+                        z: vec![0.0; 8],
+                        yaw: vec![0.0; 8],
+                    }],
+                }),
+                time_s: 0.0,
+            },
+        ));
+        assert_eq!(field(q), "trajectory.trajectory.pieces[0].y");
+        assert_eq!(
+            ConversionError::new("state", "x")
+                .under("vehicles[3]")
+                .field,
+            "vehicles[3].state"
+        );
+    }
+
+    #[test]
+    fn polynomial_roundtrip_and_gains() {
+        let p = PiecewisePolynomial::new(
+            vec![1.0, 2.0],
+            vec![[[1.0; 8], [2.0; 8], [3.0; 8], [0.0; 8]]; 2],
+        )
+        .unwrap();
+        let back = polynomial_from_pb(Some(polynomial_to_pb(&p)), "t").unwrap();
+        assert_eq!(back.coeffs(), p.coeffs());
+        assert_eq!(back.durations_s(), p.durations_s());
+        let g = Gains::NOMINAL;
+        assert_eq!(gains_from_pb(Some(gains_to_pb(&g)), "g").unwrap(), g);
+        let mut bad = gains_to_pb(&g);
+        bad.k_omega = -1.0;
+        assert_eq!(
+            gains_from_pb(Some(bad), "g").unwrap_err().field,
+            "g.k_omega"
+        );
+    }
+}
