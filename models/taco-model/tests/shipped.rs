@@ -11,7 +11,7 @@ use serde_json::{Value, json};
 
 mod common;
 
-const REQUIRE_SHIPPED: bool = false;
+const REQUIRE_SHIPPED: bool = true;
 
 /// Checks every shipped model present in `dir`; returns how many were checked.
 fn check_shipped(dir: &Path, require: bool) -> usize {

@@ -1,0 +1,257 @@
+//! Wire ↔ engine conversions the proto crate does not provide (budget, responses, model
+//! info). Requests are validated here or by `taco_proto`; every error names its field path.
+
+use std::time::Duration;
+
+use taco_proto::{
+    ConversionError, gains_to_pb, measures_to_pb, pb, prediction_row_from_pb,
+    vehicle_query_from_pb, weights_to_pb,
+};
+
+use crate::engine::{
+    Budget, BudgetRequest, GAIN_NAMES, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
+    PredictOutcome, PredictionRow, Work,
+};
+use crate::error::ServerError;
+
+/// Wire budget → per-request overrides (zero fields take the server's defaults).
+pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest, ServerError> {
+    let Some(pb::SearchBudget {
+        uniform_samples,
+        perturbations,
+        iterations,
+        perturbation_std,
+    }) = b
+    else {
+        return Ok(BudgetRequest::default());
+    };
+    let count = |v: u32| (v != 0).then_some(v as usize);
+    if !perturbation_std.is_finite() {
+        return Err(ServerError::invalid(
+            "budget.perturbation_std",
+            format!("must be finite, got {perturbation_std}"),
+        ));
+    }
+    Ok(BudgetRequest {
+        uniform_samples: count(uniform_samples),
+        perturbations: count(perturbations),
+        iterations: count(iterations),
+        perturbation_std: (perturbation_std != 0.0).then_some(perturbation_std),
+    })
+}
+
+pub fn budget_to_pb(b: &Budget) -> pb::SearchBudget {
+    let sat = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+    pb::SearchBudget {
+        uniform_samples: sat(b.uniform_samples),
+        perturbations: sat(b.perturbations),
+        iterations: sat(b.iterations),
+        perturbation_std: b.perturbation_std,
+    }
+}
+
+/// Validates and converts an OptimizeGains request (the vehicle count is checked before any
+/// vehicle is converted).
+pub fn optimize_request(
+    req: pb::OptimizeGainsRequest,
+    limits: &Limits,
+) -> Result<OptimizeRequest, ServerError> {
+    let pb::OptimizeGainsRequest {
+        vehicles,
+        budget,
+        seed,
+    } = req;
+    limits.check_vehicles(vehicles.len())?;
+    let vehicles = vehicles
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| vehicle_query_from_pb(v).map_err(|e| e.under(&format!("vehicles[{i}]"))))
+        .collect::<Result<Vec<_>, ConversionError>>()?;
+    Ok(OptimizeRequest {
+        vehicles,
+        budget: budget_from_pb(budget)?,
+        seed,
+    })
+}
+
+/// Validates and converts a PredictPerformance request.
+pub fn predict_request(
+    req: pb::PredictPerformanceRequest,
+    limits: &Limits,
+) -> Result<Vec<PredictionRow>, ServerError> {
+    let pb::PredictPerformanceRequest { rows } = req;
+    limits.check_rows(rows.len())?;
+    Ok(rows
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            prediction_row_from_pb(r)
+                .map(|(gains, query)| PredictionRow { gains, query })
+                .map_err(|e| e.under(&format!("rows[{i}]")))
+        })
+        .collect::<Result<Vec<_>, ConversionError>>()?)
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
+    pb::Timing {
+        queue_ms: ms(queue),
+        compute_ms: ms(w.compute),
+        forward_passes: u32::try_from(w.forward_passes).unwrap_or(u32::MAX),
+        rows_evaluated: w.rows_evaluated as u64,
+    }
+}
+
+pub fn optimize_response(out: OptimizeOutcome, queue: Duration) -> pb::OptimizeGainsResponse {
+    let OptimizeOutcome { choices, work } = out;
+    pb::OptimizeGainsResponse {
+        choices: choices
+            .into_iter()
+            .map(|c| pb::GainChoice {
+                vehicle_id: c.vehicle_id,
+                gains: Some(gains_to_pb(&c.gains)),
+                predicted: Some(measures_to_pb(&c.predicted)),
+                predicted_cost: c.cost,
+            })
+            .collect(),
+        timing: Some(timing_to_pb(queue, &work)),
+    }
+}
+
+pub fn predict_response(out: PredictOutcome, queue: Duration) -> pb::PredictPerformanceResponse {
+    let PredictOutcome { measures, work } = out;
+    pb::PredictPerformanceResponse {
+        measures: measures.iter().map(measures_to_pb).collect(),
+        timing: Some(timing_to_pb(queue, &work)),
+    }
+}
+
+pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
+    let ModelInfo {
+        name,
+        version,
+        input_layout,
+        output_names,
+        output_units,
+        gain_bounds,
+        default_weights,
+        horizon_steps,
+        dt_s,
+        lookahead_points,
+        lookahead_dt_s,
+        default_budget,
+        limits,
+    } = info;
+    pb::ModelInfo {
+        name: name.clone(),
+        version: version.clone(),
+        input_layout: input_layout.clone(),
+        output_names: output_names.clone(),
+        output_units: output_units.clone(),
+        gain_bounds: GAIN_NAMES
+            .iter()
+            .zip(gain_bounds.0)
+            .map(|(n, [min, max])| pb::GainBound {
+                name: (*n).into(),
+                min,
+                max,
+            })
+            .collect(),
+        default_weights: Some(weights_to_pb(default_weights)),
+        horizon_steps: *horizon_steps,
+        dt_s: *dt_s,
+        lookahead_points: u32::try_from(*lookahead_points).unwrap_or(u32::MAX),
+        lookahead_dt_s: *lookahead_dt_s,
+        default_budget: Some(budget_to_pb(default_budget)),
+        max_vehicles_per_request: u32::try_from(limits.max_vehicles).unwrap_or(u32::MAX),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn budget_zero_fields_take_defaults() {
+        assert_eq!(budget_from_pb(None).unwrap(), BudgetRequest::default());
+        let b = budget_from_pb(Some(pb::SearchBudget {
+            uniform_samples: 10,
+            perturbations: 0,
+            iterations: 3,
+            perturbation_std: 0.0,
+        }))
+        .unwrap();
+        assert_eq!(
+            b,
+            BudgetRequest {
+                uniform_samples: Some(10),
+                perturbations: None,
+                iterations: Some(3),
+                perturbation_std: None,
+            }
+        );
+        let d = Budget::default();
+        assert_eq!(b.resolve(&d).perturbations, d.perturbations);
+        let err = budget_from_pb(Some(pb::SearchBudget {
+            perturbation_std: f64::NAN,
+            ..Default::default()
+        }))
+        .unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "budget.perturbation_std: must be finite, got NaN"
+        );
+    }
+
+    #[test]
+    fn vehicle_errors_carry_the_index() {
+        let good = pb::VehicleQuery {
+            vehicle_id: "a".into(),
+            state: Some(pb::VehicleState {
+                velocity_world_m_s: Some(pb::Vec3::default()),
+                attitude: Some(pb::Quaternion {
+                    w: 1.0,
+                    ..Default::default()
+                }),
+                body_rates_body_rad_s: Some(pb::Vec3::default()),
+                position_world_m: None,
+            }),
+            reference: Some(pb::vehicle_query::Reference::Lookahead(pb::Lookahead {
+                relative_position_m: vec![pb::Vec3::default(); 21],
+            })),
+            weights: None,
+        };
+        let mut bad = good.clone();
+        bad.state.as_mut().unwrap().attitude = Some(pb::Quaternion {
+            w: 2.0,
+            ..Default::default()
+        });
+        let req = pb::OptimizeGainsRequest {
+            vehicles: vec![good.clone(), good.clone(), good.clone(), bad],
+            budget: None,
+            seed: None,
+        };
+        let err = optimize_request(req, &Limits::default()).unwrap_err();
+        assert!(
+            err.to_string()
+                .starts_with("vehicles[3].state.attitude: must be a unit quaternion"),
+            "{err}"
+        );
+        let too_many = pb::OptimizeGainsRequest {
+            vehicles: vec![good; 3],
+            ..Default::default()
+        };
+        let limits = Limits {
+            max_vehicles: 2,
+            ..Limits::default()
+        };
+        let err = optimize_request(too_many, &limits).unwrap_err();
+        assert!(
+            err.to_string().starts_with("vehicles: 3 vehicles exceed"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,704 @@
+//! The domain-level engine: owns the predictor and answers requests synchronously (the
+//! service calls it from `tokio::task::spawn_blocking`). No wire types here.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use taco_model::{ModelError, Predictor, PredictorConfig};
+use taco_sim::control::Gains;
+use taco_tuner::{
+    BatchPredictor, ContextKind, GainBounds, NUM_GAINS, NUM_MEASURES, Query, SearchConfig,
+    SearchError, VehicleQuery,
+};
+
+use crate::error::ServerError;
+use crate::predictor::ModelPredictor;
+
+/// Gain names as the API spells them (fields of `taco.v1.Gains`), in gain order.
+pub const GAIN_NAMES: [&str; NUM_GAINS] = [
+    "kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "k_r", "k_omega",
+];
+
+/// Request size limits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Vehicles per OptimizeGains request.
+    pub max_vehicles: usize,
+    /// Rows per PredictPerformance request.
+    pub max_rows: usize,
+    /// Candidate rows of one search round (vehicles × (N + N_r)); bounds the memory of a
+    /// request.
+    pub max_round_rows: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_vehicles: 256,
+            max_rows: 65_536,
+            max_round_rows: 1 << 18,
+        }
+    }
+}
+
+fn count_check(n: usize, max: usize, field: &str, what: &str) -> Result<(), ServerError> {
+    if n == 0 {
+        Err(ServerError::invalid(
+            field,
+            format!("at least one {what} is required"),
+        ))
+    } else if n > max {
+        Err(ServerError::invalid(
+            field,
+            format!("{n} {what}s exceed the server's limit of {max}"),
+        ))
+    } else {
+        Ok(())
+    }
+}
+
+impl Limits {
+    /// 1 ≤ `n` ≤ `max_vehicles`, else INVALID_ARGUMENT `vehicles`.
+    pub fn check_vehicles(&self, n: usize) -> Result<(), ServerError> {
+        count_check(n, self.max_vehicles, "vehicles", "vehicle")
+    }
+
+    /// 1 ≤ `n` ≤ `max_rows`, else INVALID_ARGUMENT `rows`.
+    pub fn check_rows(&self, n: usize) -> Result<(), ServerError> {
+        count_check(n, self.max_rows, "rows", "row")
+    }
+
+    fn validate(&self) -> Result<(), ServerError> {
+        for (v, name) in [
+            (self.max_vehicles, "max_vehicles"),
+            (self.max_rows, "max_rows"),
+            (self.max_round_rows, "max_round_rows"),
+        ] {
+            if v == 0 {
+                return Err(ServerError::invalid(
+                    format!("config.{name}"),
+                    "must be >= 1",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A random-search budget (paper §IV-B).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Budget {
+    pub uniform_samples: usize,
+    pub perturbations: usize,
+    pub iterations: usize,
+    pub perturbation_std: f64,
+}
+
+impl Default for Budget {
+    fn default() -> Self {
+        let SearchConfig {
+            uniform_samples,
+            perturbations,
+            iterations,
+            perturbation_std,
+            seed: _,
+        } = SearchConfig::default();
+        Self {
+            uniform_samples,
+            perturbations,
+            iterations,
+            perturbation_std,
+        }
+    }
+}
+
+/// A request's budget: `None` fields take the server's defaults.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BudgetRequest {
+    pub uniform_samples: Option<usize>,
+    pub perturbations: Option<usize>,
+    pub iterations: Option<usize>,
+    pub perturbation_std: Option<f64>,
+}
+
+impl BudgetRequest {
+    pub fn resolve(&self, defaults: &Budget) -> Budget {
+        Budget {
+            uniform_samples: self.uniform_samples.unwrap_or(defaults.uniform_samples),
+            perturbations: self.perturbations.unwrap_or(defaults.perturbations),
+            iterations: self.iterations.unwrap_or(defaults.iterations),
+            perturbation_std: self.perturbation_std.unwrap_or(defaults.perturbation_std),
+        }
+    }
+}
+
+/// Engine settings.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EngineConfig {
+    pub limits: Limits,
+    pub default_budget: Budget,
+}
+
+/// OptimizeGains in domain terms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimizeRequest {
+    pub vehicles: Vec<VehicleQuery>,
+    pub budget: BudgetRequest,
+    /// `None`: seed 0 (deterministic).
+    pub seed: Option<u64>,
+}
+
+/// The chosen gains of one vehicle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GainChoice {
+    pub vehicle_id: String,
+    pub gains: Gains,
+    pub predicted: [f32; NUM_MEASURES],
+    /// J = wᵀc with the vehicle's weights.
+    pub cost: f64,
+}
+
+/// Work counters of one request.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Work {
+    pub compute: Duration,
+    pub forward_passes: usize,
+    pub rows_evaluated: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimizeOutcome {
+    /// In request order.
+    pub choices: Vec<GainChoice>,
+    pub work: Work,
+}
+
+/// One PredictPerformance row: gains and the query they are evaluated for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictionRow {
+    pub gains: Gains,
+    pub query: VehicleQuery,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictOutcome {
+    /// In row order.
+    pub measures: Vec<[f32; NUM_MEASURES]>,
+    pub work: Work,
+}
+
+/// What GetModelInfo reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    /// `"full"` or `"notraj"`.
+    pub name: String,
+    pub version: String,
+    pub input_layout: Vec<String>,
+    pub output_names: Vec<String>,
+    pub output_units: Vec<String>,
+    pub gain_bounds: GainBounds,
+    pub default_weights: [f64; NUM_MEASURES],
+    pub horizon_steps: u32,
+    pub dt_s: f64,
+    pub lookahead_points: usize,
+    pub lookahead_dt_s: f64,
+    pub default_budget: Budget,
+    pub limits: Limits,
+}
+
+/// The predictor plus everything needed to answer requests.
+#[derive(Debug)]
+pub struct Engine {
+    predictor: ModelPredictor,
+    kind: ContextKind,
+    bounds: GainBounds,
+    default_weights: [f64; NUM_MEASURES],
+    config: EngineConfig,
+    info: ModelInfo,
+}
+
+/// The model version: the training dataset's checksum when the metadata has one.
+fn model_version(meta: &taco_model::ModelMetadata) -> String {
+    let s = |v: &serde_json::Value, k: &str| v.get(k).and_then(|v| v.as_str()).map(str::to_owned);
+    s(&meta.dataset, "checksum")
+        .map(|c| format!("dataset:{c}"))
+        .or_else(|| s(&meta.training, "run"))
+        .unwrap_or_else(|| "unversioned".into())
+}
+
+fn search_error(e: SearchError<ModelError>) -> ServerError {
+    match e {
+        SearchError::InvalidArgument { field, msg } => match field.as_str() {
+            "budget" => ServerError::invalid(field, msg),
+            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" => {
+                ServerError::invalid(format!("budget.{field}"), msg)
+            }
+            f if f.starts_with("vehicles[") => ServerError::invalid(field, msg),
+            _ => ServerError::Internal(format!("search: `{field}`: {msg}")),
+        },
+        SearchError::Predictor(e) => ServerError::Model(e),
+    }
+}
+
+impl Engine {
+    /// Loads the model at `path` with `threads` ONNX intra-op threads.
+    pub fn load(
+        path: impl AsRef<Path>,
+        threads: usize,
+        config: EngineConfig,
+    ) -> Result<Self, ServerError> {
+        let predictor = Predictor::load_with(
+            path,
+            PredictorConfig {
+                intra_threads: threads,
+                ..PredictorConfig::default()
+            },
+        )?;
+        Self::new(predictor, config)
+    }
+
+    pub fn new(predictor: Predictor, config: EngineConfig) -> Result<Self, ServerError> {
+        config.limits.validate()?;
+        let predictor = ModelPredictor::new(predictor);
+        let kind = predictor.context_kind();
+        if predictor.input_dim() != NUM_GAINS + kind.len() {
+            return Err(ServerError::Internal(format!(
+                "model input width {} is not {NUM_GAINS} gains + {} context values",
+                predictor.input_dim(),
+                kind.len()
+            )));
+        }
+        let b = config.default_budget;
+        SearchConfig {
+            uniform_samples: b.uniform_samples,
+            perturbations: b.perturbations,
+            iterations: b.iterations,
+            perturbation_std: b.perturbation_std,
+            seed: 0,
+        }
+        .validate::<ModelError>()
+        .map_err(|e| match e {
+            SearchError::InvalidArgument { field, msg } if field == "budget" => {
+                ServerError::invalid("config.default_budget", msg)
+            }
+            SearchError::InvalidArgument { field, msg } => {
+                ServerError::invalid(format!("config.default_budget.{field}"), msg)
+            }
+            SearchError::Predictor(e) => e.into(),
+        })?;
+        let bounds = predictor.gain_bounds();
+        let default_weights = predictor.default_weights();
+        let meta = predictor.metadata();
+        let info = ModelInfo {
+            name: meta.name.clone(),
+            version: model_version(meta),
+            input_layout: meta.input_layout.clone(),
+            output_names: meta.output_names.clone(),
+            output_units: meta.output_units.clone(),
+            gain_bounds: bounds,
+            default_weights,
+            horizon_steps: meta.horizon_steps,
+            dt_s: meta.dt_s,
+            lookahead_points: meta.lookahead_points,
+            lookahead_dt_s: meta.lookahead_dt_s,
+            default_budget: config.default_budget,
+            limits: config.limits,
+        };
+        Ok(Self {
+            predictor,
+            kind,
+            bounds,
+            default_weights,
+            config,
+            info,
+        })
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.config.limits
+    }
+
+    pub fn context_kind(&self) -> ContextKind {
+        self.kind
+    }
+
+    fn context(&self, q: &VehicleQuery, outer: &str) -> Result<Vec<f32>, ServerError> {
+        q.context(self.kind)
+            .map_err(|e| ServerError::invalid(format!("{outer}.{}", e.field), e.msg))
+    }
+
+    /// Chooses gains for every vehicle by batched random search.
+    pub fn optimize(&mut self, req: OptimizeRequest) -> Result<OptimizeOutcome, ServerError> {
+        let start = Instant::now();
+        let OptimizeRequest {
+            vehicles,
+            budget,
+            seed,
+        } = req;
+        let limits = self.config.limits;
+        limits.check_vehicles(vehicles.len())?;
+        let b = budget.resolve(&self.config.default_budget);
+        let cfg = SearchConfig {
+            uniform_samples: b.uniform_samples,
+            perturbations: b.perturbations,
+            iterations: b.iterations,
+            perturbation_std: b.perturbation_std,
+            seed: seed.unwrap_or(0),
+        };
+        cfg.validate::<ModelError>().map_err(search_error)?;
+        let per_round = if cfg.iterations == 0 {
+            cfg.uniform_samples
+        } else {
+            cfg.uniform_samples + cfg.perturbations
+        };
+        match vehicles.len().checked_mul(per_round) {
+            Some(r) if r <= limits.max_round_rows => {}
+            _ => {
+                return Err(ServerError::invalid(
+                    "budget",
+                    format!(
+                        "{} vehicles × {per_round} candidates per round exceed the server's \
+                         limit of {} rows per round",
+                        vehicles.len(),
+                        limits.max_round_rows
+                    ),
+                ));
+            }
+        }
+        let queries = vehicles
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                Ok(Query {
+                    context: self.context(v, &format!("vehicles[{i}]"))?,
+                    weights: v.weights.unwrap_or(self.default_weights),
+                })
+            })
+            .collect::<Result<Vec<_>, ServerError>>()?;
+        let (choices, stats) =
+            taco_tuner::search(&mut self.predictor, &self.bounds, &queries, &cfg)
+                .map_err(search_error)?;
+        if choices.len() != vehicles.len() {
+            return Err(ServerError::Internal(format!(
+                "search returned {} choices for {} vehicles",
+                choices.len(),
+                vehicles.len()
+            )));
+        }
+        let choices = vehicles
+            .into_iter()
+            .zip(choices)
+            .map(|(v, c)| GainChoice {
+                vehicle_id: v.vehicle_id,
+                gains: Gains::from_array(c.gains),
+                predicted: c.predicted,
+                cost: c.cost,
+            })
+            .collect();
+        Ok(OptimizeOutcome {
+            choices,
+            work: Work {
+                compute: start.elapsed(),
+                forward_passes: stats.forward_passes,
+                rows_evaluated: stats.rows_evaluated,
+            },
+        })
+    }
+
+    /// Evaluates the predictor on the given rows; gains must lie within the model's bounds.
+    pub fn predict(&mut self, rows: Vec<PredictionRow>) -> Result<PredictOutcome, ServerError> {
+        let start = Instant::now();
+        self.config.limits.check_rows(rows.len())?;
+        let d = self.predictor.input_dim();
+        let mut x = Vec::with_capacity(rows.len() * d);
+        for (i, row) in rows.iter().enumerate() {
+            let g = row.gains.to_array();
+            for (k, v) in g.iter().enumerate() {
+                let [lo, hi] = self.bounds.0[k];
+                if !(lo..=hi).contains(v) {
+                    return Err(ServerError::invalid(
+                        format!("rows[{i}].gains.{}", GAIN_NAMES[k]),
+                        format!("{v} is outside the model's bounds [{lo}, {hi}]"),
+                    ));
+                }
+            }
+            x.extend(g.map(|v| v as f32));
+            x.extend(self.context(&row.query, &format!("rows[{i}]"))?);
+        }
+        let measures = self.predictor.predict(&x, rows.len())?;
+        if measures.len() != rows.len() {
+            return Err(ServerError::Internal(format!(
+                "predictor returned {} rows for {}",
+                measures.len(),
+                rows.len()
+            )));
+        }
+        Ok(PredictOutcome {
+            measures,
+            work: Work {
+                compute: start.elapsed(),
+                forward_passes: self.predictor.passes_for(rows.len()),
+                rows_evaluated: rows.len(),
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+
+    use taco_sim::datagen::LOOKAHEAD_POINTS;
+    use taco_tuner::{Observation, Reference, cost};
+
+    use super::*;
+
+    fn fixture(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models/taco-model/tests/fixtures")
+            .join(name)
+    }
+
+    fn engine(name: &str, config: EngineConfig) -> Engine {
+        Engine::load(fixture(name), 1, config).unwrap_or_else(|e| {
+            panic!(
+                "loading the fixture model {name} failed: {e} (run the tests with \
+                 scripts/test, which sets ORT_DYLIB_PATH)"
+            )
+        })
+    }
+
+    fn small() -> EngineConfig {
+        EngineConfig {
+            default_budget: Budget {
+                uniform_samples: 32,
+                perturbations: 16,
+                iterations: 2,
+                perturbation_std: 0.05,
+            },
+            ..EngineConfig::default()
+        }
+    }
+
+    fn query(id: &str, offset: f64) -> VehicleQuery {
+        VehicleQuery {
+            vehicle_id: id.into(),
+            obs: Observation {
+                vel_world_m_s: [0.1, 0.0, 0.0],
+                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                omega_body_rad_s: [0.0; 3],
+                pos_world_m: None,
+            },
+            reference: Reference::Lookahead(std::array::from_fn(|k| {
+                [offset + 0.05 * k as f64, 0.0, 0.0]
+            })),
+            weights: None,
+        }
+    }
+
+    fn request(vehicles: Vec<VehicleQuery>, seed: Option<u64>) -> OptimizeRequest {
+        OptimizeRequest {
+            vehicles,
+            budget: BudgetRequest::default(),
+            seed,
+        }
+    }
+
+    #[test]
+    fn optimize_is_bounded_deterministic_and_consistent() {
+        let mut e = engine("tiny_full.json", small());
+        assert_eq!(e.context_kind(), ContextKind::Full);
+        let mut w = [0.0; NUM_MEASURES];
+        w[0] = 2.0;
+        w[7] = 1.0;
+        let mut q2 = query("b", 0.5);
+        q2.weights = Some(w);
+        let req = request(vec![query("a", 0.0), q2], Some(7));
+        let out = e.optimize(req.clone()).unwrap();
+        assert_eq!(out.work.forward_passes, 3);
+        assert_eq!(out.work.rows_evaluated, 2 * (32 + 2 * 48));
+        let ids: Vec<_> = out.choices.iter().map(|c| c.vehicle_id.as_str()).collect();
+        assert_eq!(ids, ["a", "b"]);
+        for (c, weights) in out.choices.iter().zip([e.info().default_weights, w]) {
+            for (k, v) in c.gains.to_array().iter().enumerate() {
+                let [lo, hi] = e.info().gain_bounds.0[k];
+                assert!((lo..=hi).contains(v), "gain {k} = {v}");
+            }
+            assert!((c.cost - cost(&weights, &c.predicted)).abs() <= 1e-9 * c.cost.abs().max(1.0));
+        }
+        let again = e.optimize(req.clone()).unwrap();
+        assert_eq!(again.choices, out.choices);
+        let other = e
+            .optimize(OptimizeRequest {
+                seed: Some(8),
+                ..req.clone()
+            })
+            .unwrap();
+        assert_ne!(other.choices[0].gains, out.choices[0].gains);
+        // Predicting the chosen gains reproduces the predicted measures.
+        let p = e
+            .predict(vec![PredictionRow {
+                gains: out.choices[0].gains,
+                query: query("", 0.0),
+            }])
+            .unwrap();
+        for (a, b) in p.measures[0].iter().zip(&out.choices[0].predicted) {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn budget_overrides_and_seed_default() {
+        let mut e = engine("tiny_full.json", small());
+        let out = e
+            .optimize(OptimizeRequest {
+                vehicles: vec![query("a", 0.0)],
+                budget: BudgetRequest {
+                    uniform_samples: Some(8),
+                    perturbations: Some(4),
+                    iterations: Some(1),
+                    perturbation_std: None,
+                },
+                seed: None,
+            })
+            .unwrap();
+        assert_eq!(out.work.rows_evaluated, 8 + 12);
+        assert_eq!(out.work.forward_passes, 2);
+        let a = e.optimize(request(vec![query("a", 0.0)], None)).unwrap();
+        let b = e.optimize(request(vec![query("a", 0.0)], Some(0))).unwrap();
+        assert_eq!(a.choices, b.choices);
+    }
+
+    #[test]
+    fn notraj_model() {
+        let mut e = engine("tiny_notraj.json", small());
+        assert_eq!(e.context_kind(), ContextKind::NoTraj);
+        assert_eq!(e.info().name, "notraj");
+        assert_eq!(e.info().input_layout.len(), 21);
+        let out = e.optimize(request(vec![query("a", 0.2)], None)).unwrap();
+        assert_eq!(out.choices.len(), 1);
+    }
+
+    fn invalid_field(r: Result<impl std::fmt::Debug, ServerError>) -> String {
+        match r {
+            Err(ServerError::InvalidArgument { field, .. }) => field,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn refusals_name_the_field() {
+        let mut e = engine(
+            "tiny_full.json",
+            EngineConfig {
+                limits: Limits {
+                    max_vehicles: 2,
+                    max_rows: 3,
+                    max_round_rows: 1000,
+                },
+                ..small()
+            },
+        );
+        assert_eq!(invalid_field(e.optimize(request(vec![], None))), "vehicles");
+        assert_eq!(
+            invalid_field(e.optimize(request(vec![query("a", 0.0); 3], None))),
+            "vehicles"
+        );
+        let big = |b: BudgetRequest| OptimizeRequest {
+            vehicles: vec![query("a", 0.0)],
+            budget: b,
+            seed: None,
+        };
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                iterations: Some(1 << 20),
+                ..Default::default()
+            }))),
+            "budget"
+        );
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                uniform_samples: Some(2000),
+                iterations: Some(0),
+                ..Default::default()
+            }))),
+            "budget"
+        );
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                perturbation_std: Some(1.5),
+                ..Default::default()
+            }))),
+            "budget.perturbation_std"
+        );
+        let mut traj = query("t", 0.0);
+        traj.reference = Reference::Trajectory {
+            trajectory: std::sync::Arc::new(
+                taco_sim::traj::PiecewisePolynomial::new(vec![1.0], vec![[[0.0; 8]; 4]]).unwrap(),
+            ),
+            t_s: 0.0,
+        };
+        assert_eq!(
+            invalid_field(e.optimize(request(vec![query("a", 0.0), traj], None))),
+            "vehicles[1].state.position_world_m"
+        );
+        let row = |g: Gains| PredictionRow {
+            gains: g,
+            query: query("", 0.0),
+        };
+        let ok = Gains::from_array([5.0, 5.0, 5.0, 3.0, 3.0, 3.0, 300.0, 40.0]);
+        let mut bad = ok.to_array();
+        bad[6] = 700.0;
+        assert_eq!(invalid_field(e.predict(vec![])), "rows");
+        assert_eq!(invalid_field(e.predict(vec![row(ok); 4])), "rows");
+        assert_eq!(
+            invalid_field(e.predict(vec![row(ok), row(ok), row(Gains::from_array(bad))])),
+            "rows[2].gains.k_r"
+        );
+        assert_eq!(e.predict(vec![row(ok); 3]).unwrap().measures.len(), 3);
+        assert_eq!(LOOKAHEAD_POINTS, 21);
+    }
+
+    #[test]
+    fn bad_config_is_refused() {
+        let p = Predictor::load(fixture("tiny_full.json")).unwrap();
+        let err = Engine::new(
+            p,
+            EngineConfig {
+                default_budget: Budget {
+                    uniform_samples: 0,
+                    ..Budget::default()
+                },
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(
+            invalid_field(Err::<(), _>(err)),
+            "config.default_budget.uniform_samples"
+        );
+        let err = Engine::load("/nonexistent/model.json", 1, EngineConfig::default()).unwrap_err();
+        assert!(matches!(err, ServerError::Model(_)), "{err:?}");
+        assert!(err.to_string().contains("/nonexistent/model.json"), "{err}");
+    }
+
+    #[test]
+    fn large_batches_are_chunked() {
+        let mut e = engine("tiny_full.json", small());
+        let max = e.predictor.max_batch();
+        let d = e.predictor.input_dim();
+        let mut row = vec![0.0f32; d];
+        row[..8].copy_from_slice(&[5.0, 5.0, 5.0, 3.0, 3.0, 3.0, 300.0, 40.0]);
+        row[14] = 1.0;
+        let rows = max + 3;
+        let x: Vec<f32> = row.iter().copied().cycle().take(rows * d).collect();
+        let c = e.predictor.predict(&x, rows).unwrap();
+        assert_eq!(c.len(), rows);
+        assert!((c[0][0] - c[rows - 1][0]).abs() <= 1e-5 * c[0][0].abs().max(1.0));
+        assert_eq!(e.predictor.passes_for(rows), 2);
+    }
+}

@@ -1,0 +1,77 @@
+//! Adapter: the ONNX predictor of `taco-model` as the tuner's [`BatchPredictor`].
+
+use taco_model::{InputError, ModelError, ModelKind, ModelMetadata, Predictor};
+use taco_tuner::{BatchPredictor, ContextKind, GainBounds, NUM_MEASURES};
+
+/// A loaded [`Predictor`] that accepts batches of any size (split into `max_batch` chunks).
+#[derive(Debug)]
+pub struct ModelPredictor {
+    inner: Predictor,
+}
+
+impl ModelPredictor {
+    pub fn new(inner: Predictor) -> Self {
+        Self { inner }
+    }
+
+    /// The context the model takes after the gains.
+    pub fn context_kind(&self) -> ContextKind {
+        match self.inner.kind() {
+            ModelKind::Full => ContextKind::Full,
+            ModelKind::NoTraj => ContextKind::NoTraj,
+        }
+    }
+
+    pub fn metadata(&self) -> &ModelMetadata {
+        self.inner.metadata()
+    }
+
+    /// The model's gain bounds.
+    pub fn gain_bounds(&self) -> GainBounds {
+        GainBounds(self.inner.gain_bounds().map(|(lo, hi)| [lo, hi]))
+    }
+
+    pub fn default_weights(&self) -> [f64; NUM_MEASURES] {
+        self.inner.default_weights()
+    }
+
+    /// Rows per ONNX Runtime call.
+    pub fn max_batch(&self) -> usize {
+        self.inner.config().max_batch
+    }
+
+    /// ONNX Runtime calls needed for `rows` rows.
+    pub fn passes_for(&self, rows: usize) -> usize {
+        rows.div_ceil(self.max_batch())
+    }
+}
+
+impl BatchPredictor for ModelPredictor {
+    type Error = ModelError;
+
+    fn input_dim(&self) -> usize {
+        self.inner.input_dim()
+    }
+
+    fn predict(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_MEASURES]>, ModelError> {
+        let max = self.max_batch();
+        if rows <= max {
+            return self.inner.predict(x, rows);
+        }
+        let d = self.input_dim();
+        if x.len() != rows.saturating_mul(d) {
+            return Err(InputError::Length {
+                rows,
+                input_dim: d,
+                expected: rows.saturating_mul(d),
+                found: x.len(),
+            }
+            .into());
+        }
+        let mut out = Vec::with_capacity(rows);
+        for chunk in x.chunks(max * d) {
+            out.extend(self.inner.predict(chunk, chunk.len() / d)?);
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,101 @@
+//! Serving: the gRPC router (GainTuner, grpc.health.v1, reflection v1) and graceful shutdown.
+
+use std::future::Future;
+use std::time::Duration;
+
+use taco_proto::pb;
+use taco_proto::pb::gain_tuner_server::GainTunerServer;
+use tokio::net::TcpListener;
+use tonic::transport::Server;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+
+use crate::engine::Engine;
+use crate::service::TunerService;
+
+/// Settings of the transport around the engine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServeConfig {
+    /// Requests queued or running at once (more: RESOURCE_EXHAUSTED).
+    pub max_pending: usize,
+    /// After the shutdown signal, how long in-flight requests may take before the server
+    /// stops anyway.
+    pub shutdown_grace: Duration,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            max_pending: 64,
+            shutdown_grace: Duration::from_secs(10),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("reflection service: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Largest accepted request message (tonic's default is 4 MiB, about 6 000 PredictPerformance
+/// rows with lookaheads).
+pub const MAX_REQUEST_BYTES: usize = 64 << 20;
+
+/// The service name health reports for the tuner (`taco.v1.GainTuner`).
+pub const SERVICE_NAME: &str = <GainTunerServer<TunerService> as tonic::server::NamedService>::NAME;
+
+/// Serves on `listener` until `shutdown` completes; then reports NOT_SERVING, stops
+/// accepting, and drains in-flight requests (at most `shutdown_grace`).
+pub async fn serve(
+    engine: Engine,
+    config: ServeConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let tuner = TunerService::new(engine, config.max_pending.max(1));
+    let flag = tuner.shutdown_flag();
+    health.set_serving::<GainTunerServer<TunerService>>().await;
+    health.set_service_status("", ServingStatus::Serving).await;
+
+    let (draining_tx, draining_rx) = tokio::sync::oneshot::channel::<()>();
+    let signal = async move {
+        shutdown.await;
+        tracing::info!("shutdown requested: NOT_SERVING, draining in-flight requests");
+        flag.begin();
+        health
+            .set_not_serving::<GainTunerServer<TunerService>>()
+            .await;
+        health
+            .set_service_status("", ServingStatus::NotServing)
+            .await;
+        let _ = draining_tx.send(());
+    };
+    let server = Server::builder()
+        .add_service(health_svc)
+        .add_service(reflection)
+        .add_service(GainTunerServer::new(tuner).max_decoding_message_size(MAX_REQUEST_BYTES))
+        .serve_with_incoming_shutdown(TcpIncoming::from(listener), signal);
+    let grace = async move {
+        if draining_rx.await.is_err() {
+            std::future::pending::<()>().await;
+        }
+        tokio::time::sleep(config.shutdown_grace).await;
+    };
+    tokio::select! {
+        r = server => r?,
+        () = grace => tracing::warn!(
+            grace_s = config.shutdown_grace.as_secs_f64(),
+            "in-flight requests did not finish within the shutdown grace period; stopping"
+        ),
+    }
+    tracing::info!("server stopped");
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! Every RPC against the real server with the tiny fixture models.
+
+use taco_e2e::taco_proto::pb;
+use taco_e2e::*;
+
+fn start(model: &str, extra: &[&str]) -> Server {
+    Server::start(
+        std::path::Path::new(env!("CARGO_BIN_EXE_taco-server")),
+        &fixture(model),
+        extra,
+    )
+}
+
+const DEFAULT_WEIGHTS: [f64; 8] = [1.0, 1.0, 1.0, 0.1, 0.01, 0.0, 0.1, 1.0];
+
+fn assert_close(a: f64, b: f64, rel: f64, what: &str) {
+    assert!(
+        (a - b).abs() <= rel * a.abs().max(b.abs()).max(1.0),
+        "{what}: {a} vs {b}"
+    );
+}
+
+fn request(seed: Option<u64>) -> pb::OptimizeGainsRequest {
+    let mut by_traj = query("traj", 0.0);
+    by_traj.reference = Some(pb::vehicle_query::Reference::Trajectory(trajectory()));
+    let mut weighted = query("weighted", 0.3);
+    weighted.weights = Some(pb::CostWeights {
+        values: vec![2.0, 0.0, 0.5, 0.0, 0.0, 0.1, 0.0, 3.0],
+    });
+    pb::OptimizeGainsRequest {
+        vehicles: vec![query("cf1", 0.1), by_traj, weighted],
+        budget: Some(small_budget()),
+        seed,
+    }
+}
+
+#[tokio::test]
+async fn optimize_predict_and_info_on_the_full_model() {
+    let server = start("tiny_full.json", &["--max-vehicles", "32"]);
+    let mut c = server.client().await;
+
+    let info = c
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.name, "full");
+    assert_eq!(info.input_layout.len(), 81);
+    assert_eq!(info.output_names.len(), 8);
+    assert_eq!(info.output_units.len(), 8);
+    assert_eq!(info.horizon_steps, 100);
+    assert_eq!(info.lookahead_points, 21);
+    assert_close(info.dt_s, 0.01, 1e-12, "dt_s");
+    assert_close(info.lookahead_dt_s, 0.05, 1e-12, "lookahead_dt_s");
+    assert_eq!(info.max_vehicles_per_request, 32);
+    let names: Vec<_> = info.gain_bounds.iter().map(|b| b.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "k_r", "k_omega"
+        ]
+    );
+    assert_eq!(
+        (info.gain_bounds[6].min, info.gain_bounds[6].max),
+        (200.0, 600.0)
+    );
+    assert_eq!(info.default_weights.unwrap().values, DEFAULT_WEIGHTS);
+    let b = info.default_budget.unwrap();
+    assert_eq!(
+        (b.uniform_samples, b.perturbations, b.iterations),
+        (256, 256, 2)
+    );
+
+    let out = c
+        .optimize_gains(request(Some(42)))
+        .await
+        .unwrap()
+        .into_inner();
+    let ids: Vec<_> = out.choices.iter().map(|c| c.vehicle_id.as_str()).collect();
+    assert_eq!(ids, ["cf1", "traj", "weighted"]);
+    let t = out.timing.unwrap();
+    assert_eq!(t.forward_passes, 3);
+    assert_eq!(t.rows_evaluated, 3 * (64 + 2 * (64 + 32)));
+    assert!(t.compute_ms > 0.0 && t.queue_ms >= 0.0, "{t:?}");
+    let custom = [2.0, 0.0, 0.5, 0.0, 0.0, 0.1, 0.0, 3.0];
+    for (choice, w) in out
+        .choices
+        .iter()
+        .zip([DEFAULT_WEIGHTS, DEFAULT_WEIGHTS, custom])
+    {
+        let g = gains_array(choice.gains.as_ref().unwrap());
+        for (k, (v, b)) in g.iter().zip(&info.gain_bounds).enumerate() {
+            assert!(
+                (b.min..=b.max).contains(v),
+                "{}: gain {k} = {v} outside [{}, {}]",
+                choice.vehicle_id,
+                b.min,
+                b.max
+            );
+        }
+        let m = measures(choice.predicted.as_ref().unwrap());
+        assert!(m.iter().all(|v| v.is_finite()));
+        let j: f64 = w.iter().zip(&m).map(|(w, c)| w * c).sum();
+        assert_close(choice.predicted_cost, j, 1e-9, "predicted_cost vs w·c");
+    }
+
+    // Same seed and inputs → same gains; another seed → other gains; no seed = seed 0.
+    let again = c
+        .optimize_gains(request(Some(42)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(again.choices, out.choices);
+    let other = c
+        .optimize_gains(request(Some(43)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_ne!(other.choices[0].gains, out.choices[0].gains);
+    let unseeded = c.optimize_gains(request(None)).await.unwrap().into_inner();
+    let zero = c
+        .optimize_gains(request(Some(0)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(unseeded.choices, zero.choices);
+
+    // A vehicle's result does not depend on the others in the request.
+    let mut alone = request(Some(42));
+    alone.vehicles.truncate(1);
+    let alone = c.optimize_gains(alone).await.unwrap().into_inner();
+    assert_eq!(alone.choices[0], out.choices[0]);
+
+    // Zero budget fields take the server's defaults (256, 256, 2).
+    let defaults = c
+        .optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![query("d", 0.0)],
+            budget: Some(pb::SearchBudget {
+                iterations: 1,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(defaults.timing.unwrap().rows_evaluated, 256 + 512);
+
+    // PredictPerformance of the chosen gains reproduces the search's prediction.
+    let chosen = out.choices[0].gains.unwrap();
+    let p = c
+        .predict_performance(pb::PredictPerformanceRequest {
+            rows: vec![row(chosen, 0.1), row(gains(), 0.0), row(gains(), 0.5)],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(p.measures.len(), 3);
+    let t = p.timing.unwrap();
+    assert_eq!((t.forward_passes, t.rows_evaluated), (1, 3));
+    let predicted = measures(out.choices[0].predicted.as_ref().unwrap());
+    for (a, b) in measures(&p.measures[0]).iter().zip(predicted) {
+        assert_close(
+            *a,
+            b,
+            1e-4,
+            "PredictPerformance vs OptimizeGains prediction",
+        );
+    }
+    assert!(
+        p.measures
+            .iter()
+            .all(|m| measures(m).iter().all(|v| v.is_finite()))
+    );
+    assert_ne!(p.measures[1], p.measures[2], "the reference must matter");
+}
+
+#[tokio::test]
+async fn notraj_model() {
+    let server = start("tiny_notraj.json", &[]);
+    let mut c = server.client().await;
+    let info = c
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.name, "notraj");
+    assert_eq!(info.input_layout.len(), 21);
+    let out = c
+        .optimize_gains(request(Some(1)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(out.choices.len(), 3);
+    for choice in &out.choices {
+        let g = gains_array(choice.gains.as_ref().unwrap());
+        for (v, b) in g.iter().zip(&info.gain_bounds) {
+            assert!((b.min..=b.max).contains(v));
+        }
+    }
+    let p = c
+        .predict_performance(pb::PredictPerformanceRequest {
+            rows: vec![row(gains(), 0.0)],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(p.measures.len(), 1);
+}
