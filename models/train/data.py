@@ -1,0 +1,199 @@
+"""Loading and validation of `taco-sim datagen` datasets (format "taco-dataset/1").
+
+A dataset folder holds `manifest.json` and one `.npy` file per field. `load_dataset` checks the
+manifest's format, feature layout, file dtypes and shapes (and optionally each file's sha256)
+before building model inputs, and fails with a `DatasetError` naming the problem otherwise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+DATASET_FORMAT = "taco-dataset/1"
+
+GAIN_NAMES = ["kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "kR", "kOmega"]
+OBS_NAMES = [
+    "vx_world_m_s", "vy_world_m_s", "vz_world_m_s",
+    "qx", "qy", "qz", "qw",
+    "wx_body_rad_s", "wy_body_rad_s", "wz_body_rad_s",
+]
+POS_ERR_NAMES = ["ex_world_m", "ey_world_m", "ez_world_m"]
+MEASURE_NAMES = [
+    "mean_abs_pos_err_x_m", "mean_abs_pos_err_y_m", "mean_abs_pos_err_z_m",
+    "mean_vel_err_m_s", "mean_body_rate_rad_s", "mean_thrust_n", "mean_moment_nm",
+    "terminal_pos_err_m",
+]
+MEASURE_UNITS = ["m", "m", "m", "m/s", "rad/s", "N", "N*m", "m"]
+LOOKAHEAD_POINTS = 21
+TAU_NAMES = [f"tau{k}_{a}" for k in range(LOOKAHEAD_POINTS) for a in "xyz"]  # k-major
+
+#: Input layout of each model variant: gains, observation, then the reference information.
+INPUT_LAYOUTS = {
+    "full": GAIN_NAMES + OBS_NAMES + TAU_NAMES,  # 8 + 10 + 63 = 81
+    "notraj": GAIN_NAMES + OBS_NAMES + POS_ERR_NAMES,  # 8 + 10 + 3 = 21
+}
+
+#: Expected (dtype, trailing shape) of every file; the leading dimension is the sample count.
+FILE_SPECS = {
+    "gains.npy": ("<f4", (8,)),
+    "obs.npy": ("<f4", (10,)),
+    "lookahead.npy": ("<f4", (LOOKAHEAD_POINTS, 3)),
+    "pos_err.npy": ("<f4", (3,)),
+    "measures.npy": ("<f4", (8,)),
+    "crashed.npy": ("|u1", ()),
+    "traj_kind.npy": ("|u1", ()),
+}
+
+CRASH_TARGET_RULE = (
+    "Targets of crashed samples (crashed.npy == 1) are replaced, for every measure, by the "
+    "maximum of that measure over the non-crashed samples of the training set (the values are "
+    "listed in training.crash_penalty); the raw measures of a crashed sample are means over the "
+    "steps before the crash and would otherwise look deceptively good."
+)
+
+
+class DatasetError(ValueError):
+    """A dataset folder that does not match the expected format."""
+
+
+@dataclass
+class Dataset:
+    """One dataset folder, with the model input of one variant built."""
+
+    path: str
+    manifest: dict
+    x: np.ndarray  # [N, D] float32, layout INPUT_LAYOUTS[variant]
+    measures: np.ndarray  # [N, 8] float32, raw measures as generated
+    crashed: np.ndarray  # [N] bool
+    traj_kind: np.ndarray  # [N] uint8
+
+    @property
+    def samples(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def gains_per_state(self) -> int:
+        return int(self.manifest["config"].get("gains_per_state", 1))
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(path: str) -> dict:
+    """Reads and validates `path/manifest.json` (format and feature layout)."""
+    mpath = os.path.join(path, "manifest.json")
+    if not os.path.isfile(mpath):
+        raise DatasetError(f"{path}: no manifest.json (not a taco-sim datagen folder?)")
+    with open(mpath) as f:
+        manifest = json.load(f)
+    if manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(
+            f"{mpath}: format {manifest.get('format')!r}, expected {DATASET_FORMAT!r}")
+    layout = manifest.get("feature_layout", {})
+    for key, expected in [("gains", GAIN_NAMES), ("obs", OBS_NAMES),
+                          ("pos_err", POS_ERR_NAMES), ("measures", MEASURE_NAMES)]:
+        if layout.get(key) != expected:
+            raise DatasetError(
+                f"{mpath}: feature_layout.{key} is {layout.get(key)!r}, expected {expected!r}")
+    if not str(layout.get("lookahead", "")).startswith(f"[{LOOKAHEAD_POINTS}, 3]"):
+        raise DatasetError(f"{mpath}: feature_layout.lookahead is {layout.get('lookahead')!r}, "
+                           f"expected a [{LOOKAHEAD_POINTS}, 3] lookahead")
+    if "xyzw" not in str(layout.get("quaternion_order", "")).replace(", ", ""):
+        raise DatasetError(f"{mpath}: quaternion_order {layout.get('quaternion_order')!r}, "
+                           "expected x, y, z, w")
+    config = manifest.get("config", {})
+    for key, expected in [("horizon_steps", 100), ("dt_s", 0.01), ("lookahead_dt_s", 0.05)]:
+        if config.get(key) != expected:
+            raise DatasetError(f"{mpath}: config.{key} is {config.get(key)!r}, expected {expected}")
+    bounds = config.get("gain_bounds")
+    if not (isinstance(bounds, list) and len(bounds) == 8 and all(len(b) == 2 for b in bounds)):
+        raise DatasetError(f"{mpath}: config.gain_bounds must be 8 [lo, hi] pairs")
+    return manifest
+
+
+def load_dataset(path: str, variant: str, verify_sha256: bool = True,
+                 limit: int | None = None) -> Dataset:
+    """Loads a dataset folder and builds the input matrix of `variant` ("full" or "notraj").
+
+    `limit` keeps only the first `limit` samples (nested subsets for learning curves; samples
+    of one trajectory are consecutive, so a prefix is a set of whole trajectories).
+    """
+    if variant not in INPUT_LAYOUTS:
+        raise ValueError(f"unknown model variant {variant!r}; expected one of {list(INPUT_LAYOUTS)}")
+    manifest = read_manifest(path)
+    n = manifest.get("samples")
+    files = manifest.get("files", {})
+    arrays = {}
+    for name, (dtype, tail) in FILE_SPECS.items():
+        fpath = os.path.join(path, name)
+        entry = files.get(name)
+        if entry is None:
+            raise DatasetError(f"{path}: manifest lists no {name}")
+        if not os.path.isfile(fpath):
+            raise DatasetError(f"{path}: {name} is missing")
+        arr = np.load(fpath, mmap_mode="r")
+        expected_shape = (n, *tail)
+        if tuple(arr.shape) != expected_shape or list(entry.get("shape", [])) != list(expected_shape):
+            raise DatasetError(f"{fpath}: shape {tuple(arr.shape)} (manifest {entry.get('shape')}), "
+                               f"expected {expected_shape}")
+        if arr.dtype.str != dtype or entry.get("dtype") != dtype:
+            raise DatasetError(f"{fpath}: dtype {arr.dtype.str} (manifest {entry.get('dtype')}), "
+                               f"expected {dtype}")
+        if verify_sha256 and _sha256(fpath) != entry.get("sha256"):
+            raise DatasetError(f"{fpath}: sha256 does not match the manifest (corrupt or edited)")
+        arrays[name] = arr
+    m = n if limit is None else min(int(limit), n)
+    g = np.asarray(arrays["gains.npy"][:m])
+    o = np.asarray(arrays["obs.npy"][:m])
+    if variant == "full":
+        ref = np.asarray(arrays["lookahead.npy"][:m]).reshape(m, 3 * LOOKAHEAD_POINTS)
+    else:
+        ref = np.asarray(arrays["pos_err.npy"][:m])
+    x = np.ascontiguousarray(np.concatenate([g, o, ref], axis=1), dtype=np.float32)
+    measures = np.asarray(arrays["measures.npy"][:m], dtype=np.float32)
+    if not (np.isfinite(x).all() and np.isfinite(measures).all()):
+        raise DatasetError(f"{path}: non-finite values in the inputs or measures")
+    return Dataset(path=path, manifest=manifest, x=x, measures=measures,
+                   crashed=np.asarray(arrays["crashed.npy"][:m]).astype(bool),
+                   traj_kind=np.asarray(arrays["traj_kind.npy"][:m]))
+
+
+def crash_penalty(measures: np.ndarray, crashed: np.ndarray) -> np.ndarray:
+    """Per-measure maximum over non-crashed samples: the target of every crashed sample."""
+    if (~crashed).sum() == 0:
+        raise DatasetError("no non-crashed samples to derive the crash penalty from")
+    return measures[~crashed].max(axis=0).astype(np.float32)
+
+
+def targets(ds: Dataset, penalty: np.ndarray) -> np.ndarray:
+    """Training targets: the measures, with crashed rows replaced by `penalty`."""
+    c = ds.measures.copy()
+    c[ds.crashed] = penalty
+    return c
+
+
+def dataset_info(ds: Dataset) -> dict:
+    """The `dataset` block of the model metadata."""
+    cfg = ds.manifest["config"]
+    gps = int(cfg.get("gains_per_state", 1))
+    cmd = (f"taco-sim datagen --samples {ds.manifest['samples_total']} --seed {cfg['seed']}"
+           + (f" --gains-per-state {gps}" if gps != 1 else "") + f" --out {ds.path}")
+    return {
+        "path_hint": ds.path,
+        "samples": int(ds.manifest["samples"]),
+        "samples_used": int(ds.samples),
+        "seed": int(cfg["seed"]),
+        "checksum": ds.manifest["checksum"],
+        "generator": ds.manifest.get("generator"),
+        "generator_command": cmd,
+    }

@@ -1,0 +1,105 @@
+"""Evaluation: per-output R²/MAE against a predict-the-mean baseline, and ranking quality."""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Default cost weights w for J = wᵀc: per-axis mean position error, small velocity-error and
+#: body-rate terms, no effort terms, terminal position error (emphasises tracking).
+DEFAULT_COST_WEIGHTS = [1.0, 1.0, 1.0, 0.1, 0.01, 0.0, 0.0, 1.0]
+
+
+def rankdata(a: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1 of a 1-D array, ties sharing their average rank."""
+    a = np.asarray(a)
+    order = np.argsort(a, kind="mergesort")
+    s = a[order]
+    ranks = np.empty(len(a), dtype=np.float64)
+    # boundaries of runs of equal values
+    edges = np.flatnonzero(np.r_[True, s[1:] != s[:-1], True])
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        ranks[order[lo:hi]] = 0.5 * (lo + hi - 1)
+    return ranks
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation (NaN when either side is constant)."""
+    ra, rb = rankdata(a), rankdata(b)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    den = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / den) if den > 0 else float("nan")
+
+
+def regression_metrics(pred: np.ndarray, true: np.ndarray, baseline: np.ndarray,
+                       names: list[str]) -> dict:
+    """Per-output R² and MAE of `pred` and of the constant `baseline` prediction."""
+    pred, true = pred.astype(np.float64), true.astype(np.float64)
+    base = np.broadcast_to(np.asarray(baseline, dtype=np.float64), true.shape)
+    ss_tot = ((true - true.mean(axis=0)) ** 2).sum(axis=0)
+
+    def r2(p):
+        return 1.0 - ((true - p) ** 2).sum(axis=0) / np.where(ss_tot > 0, ss_tot, np.nan)
+
+    out = {
+        "samples": int(len(true)),
+        "r2": dict(zip(names, r2(pred).tolist())),
+        "mae": dict(zip(names, np.abs(pred - true).mean(axis=0).tolist())),
+        "baseline_r2": dict(zip(names, r2(base).tolist())),
+        "baseline_mae": dict(zip(names, np.abs(base - true).mean(axis=0).tolist())),
+    }
+    out["mean_r2"] = float(np.nanmean(list(out["r2"].values())))
+    out["baseline_mean_r2"] = float(np.nanmean(list(out["baseline_r2"].values())))
+    return out
+
+
+def cost_metrics(pred: np.ndarray, true: np.ndarray, baseline: np.ndarray, w) -> dict:
+    """R² and MAE of the scalar cost J = wᵀc, for the model and the baseline."""
+    w = np.asarray(w, dtype=np.float64)
+    jp, jt = pred.astype(np.float64) @ w, true.astype(np.float64) @ w
+    jb = float(np.asarray(baseline, dtype=np.float64) @ w)
+    ss_tot = ((jt - jt.mean()) ** 2).sum()
+    return {
+        "r2": float(1.0 - ((jt - jp) ** 2).sum() / ss_tot),
+        "mae": float(np.abs(jt - jp).mean()),
+        "baseline_r2": float(1.0 - ((jt - jb) ** 2).sum() / ss_tot),
+        "baseline_mae": float(np.abs(jt - jb).mean()),
+        "spearman": spearman(jp, jt),
+    }
+
+
+def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
+                    group: int, w) -> dict:
+    """Per-state ranking quality on a ranking set (consecutive blocks of `group` candidates).
+
+    True J = wᵀc uses the measured c of non-crashed candidates; crashed candidates are the
+    worst (J = +inf, tied among themselves). States whose true J is constant (every candidate
+    crashed) have no defined correlation and are left out (counted in `states_undefined`).
+    Also reports where the predicted-best candidate ranks under the true J
+    (`top1_true_percentile`: 0 = it is the true best, 1 = the true worst), which is what a
+    gain search that picks argmin Ĵ experiences.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    n = len(pred) // group
+    jp = (pred.astype(np.float64) @ w).reshape(n, group)
+    jt = (measures.astype(np.float64) @ w).reshape(n, group)
+    jt = np.where(crashed.reshape(n, group), np.inf, jt)
+    rho, top1 = [], []
+    for s in range(n):
+        r = spearman(jp[s], jt[s])
+        if np.isnan(r):
+            continue
+        rho.append(r)
+        true_rank = rankdata(jt[s])
+        top1.append(true_rank[np.argmin(jp[s])] / (group - 1))
+    rho, top1 = np.array(rho), np.array(top1)
+    return {
+        "states": int(n),
+        "candidates_per_state": int(group),
+        "states_undefined": int(n - len(rho)),
+        "spearman_mean": float(rho.mean()),
+        "spearman_median": float(np.median(rho)),
+        "spearman_p10": float(np.percentile(rho, 10)),
+        "top1_true_percentile_mean": float(top1.mean()),
+        "top1_true_percentile_median": float(np.median(top1)),
+    }

@@ -1,0 +1,109 @@
+"""The predictor F̂(g, o, τ̄) → c: an MLP with its input and output normalisation built in.
+
+The exported graph takes raw inputs x (physical units, layout of `data.INPUT_LAYOUTS`) and
+returns c in physical units: normalisation statistics are registered buffers, so the ONNX file
+is self-contained.
+
+Targets are trained in a transformed, standardised space. Per output i the transform is
+    y_i = log(c_i + s_i)   for "log" outputs (s_i > 0 a shift), or  y_i = c_i  otherwise,
+followed by z_i = (y_i − μ_i) / σ_i. The network predicts z; `forward` inverts both steps and
+clamps c to the range of the training targets [c_min, c_max] (c_max is the crash penalty, so no
+prediction is worse than a crash; without the clamp, exp() of an extrapolated y can produce
+absurd values).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+HIDDEN = (512, 512, 256, 256)
+TARGET_TRANSFORMS = ("standard", "log1p", "log")
+#: Index of mean_thrust_n, which can be negative (commanded collective thrust) and is never
+#: log-transformed.
+THRUST_INDEX = 5
+
+
+class TargetTransform:
+    """Forward transform c → y (numpy), parameterised by a mask of log outputs and shifts."""
+
+    def __init__(self, kind: str, train_c: np.ndarray):
+        if kind not in TARGET_TRANSFORMS:
+            raise ValueError(f"unknown target transform {kind!r}; expected {TARGET_TRANSFORMS}")
+        n_out = train_c.shape[1]
+        self.kind = kind
+        self.log_mask = np.zeros(n_out, dtype=bool)
+        self.shift = np.zeros(n_out, dtype=np.float64)
+        if kind != "standard":
+            self.log_mask[:] = train_c.min(axis=0) >= 0.0
+            self.log_mask[THRUST_INDEX] = False
+            if kind == "log1p":
+                self.shift[self.log_mask] = 1.0
+            else:  # log(c + 1 % of the median): relative errors count, tiny values stay finite
+                med = np.median(train_c, axis=0)
+                self.shift[self.log_mask] = 0.01 * med[self.log_mask]
+        # Output range (training targets) and the matching cap on y before exp().
+        self.c_min = train_c.min(axis=0).astype(np.float64)
+        self.c_max = train_c.max(axis=0).astype(np.float64)
+        self.y_cap = np.where(self.log_mask, np.log(np.maximum(self.c_max + self.shift, 1e-30)),
+                              0.0)
+
+    def __call__(self, c: np.ndarray) -> np.ndarray:
+        c = c.astype(np.float64)
+        y = c.copy()
+        y[:, self.log_mask] = np.log(c[:, self.log_mask] + self.shift[self.log_mask])
+        return y
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "log_outputs": self.log_mask.tolist(),
+                "shift": self.shift.tolist(), "output_min": self.c_min.tolist(),
+                "output_max": self.c_max.tolist()}
+
+
+class TacoMLP(nn.Module):
+    """MLP with ReLU hidden layers; raw x in, physical c out."""
+
+    def __init__(self, x_mean, x_std, y_mean, y_std, log_mask, shift, y_cap, c_min, c_max,
+                 hidden=HIDDEN, n_out: int = 8):
+        super().__init__()
+        d_in = len(x_mean)
+        f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        self.register_buffer("x_mean", f32(x_mean))
+        self.register_buffer("x_std", f32(x_std))
+        self.register_buffer("y_mean", f32(y_mean))
+        self.register_buffer("y_std", f32(y_std))
+        self.register_buffer("log_mask", torch.as_tensor(np.asarray(log_mask, dtype=bool)))
+        self.register_buffer("shift", f32(shift))
+        self.register_buffer("y_cap", f32(y_cap))
+        self.register_buffer("c_min", f32(c_min))
+        self.register_buffer("c_max", f32(c_max))
+        layers, d = [], d_in
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        layers.append(nn.Linear(d, n_out))
+        self.net = nn.Sequential(*layers)
+        self.d_in, self.n_out, self.hidden = d_in, n_out, tuple(hidden)
+
+    def normalized(self, x: torch.Tensor) -> torch.Tensor:
+        """Standardised prediction z (the training space)."""
+        return self.net((x - self.x_mean) / self.x_std)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.normalized(x) * self.y_std + self.y_mean
+        c_log = torch.exp(torch.minimum(y, self.y_cap)) - self.shift
+        c = torch.where(self.log_mask, c_log, y)
+        return torch.minimum(torch.maximum(c, self.c_min), self.c_max)
+
+
+def build_model(x_train: np.ndarray, c_train: np.ndarray, transform: TargetTransform) -> TacoMLP:
+    """A fresh model whose normalisation statistics come from the training set."""
+    x_mean = x_train.mean(axis=0, dtype=np.float64)
+    x_std = x_train.std(axis=0, dtype=np.float64)
+    x_std = np.where(x_std < 1e-6, 1.0, x_std)  # constant features pass through unscaled
+    y = transform(c_train)
+    y_mean, y_std = y.mean(axis=0), y.std(axis=0)
+    y_std = np.where(y_std < 1e-12, 1.0, y_std)
+    return TacoMLP(x_mean, x_std, y_mean, y_std, transform.log_mask, transform.shift,
+                   transform.y_cap, transform.c_min, transform.c_max)

@@ -1,0 +1,344 @@
+"""Train one TACO predictor (Full or No-Traj), evaluate it and export it.
+
+Example (from the repository root):
+
+    /work/venv-torch/bin/python -m models.train.train --model full \
+        --data /work/data/train1m --val /work/data/val --rank /work/data/rank \
+        --epochs 24 --out models --run-dir /work/runs/full
+
+Writes, with --out: <out>/<model>.onnx, <out>/<model>.json (metadata),
+<out>/fixtures/<model>_parity.json and <out>/plots/<model>_*.png. Always writes
+<run-dir>/summary.json (history + metrics) and <run-dir>/checkpoint.pt (re-export without
+retraining: --resume <run-dir>/checkpoint.pt --epochs 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+
+import numpy as np
+import torch
+
+from . import data as D
+from . import export as E
+from . import metrics as M
+from .model import TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", choices=list(D.INPUT_LAYOUTS), required=True)
+    p.add_argument("--data", required=True, help="training dataset folder (taco-sim datagen)")
+    p.add_argument("--val", required=True, help="held-out validation dataset folder")
+    p.add_argument("--rank", help="ranking dataset folder (--gains-per-state > 1)")
+    p.add_argument("--limit", type=int, help="use only the first LIMIT training samples")
+    p.add_argument("--val-limit", type=int, help="use only the first VAL_LIMIT validation samples")
+    p.add_argument("--epoch-val-limit", type=int,
+                   help="per-epoch validation loss on the first N validation rows only "
+                        "(final metrics always use all of them)")
+    p.add_argument("--epochs", type=int, default=24)
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (Adam)")
+    p.add_argument("--lr-final", type=float, default=1e-2, help="final LR as a fraction of --lr")
+    p.add_argument("--warmup-steps", type=int, default=500,
+                   help="warm-up steps (at most 5 %% of the planned steps)")
+    p.add_argument("--target-transform", choices=TARGET_TRANSFORMS, default="log")
+    p.add_argument("--cost-weights", type=float, nargs=8, default=M.DEFAULT_COST_WEIGHTS)
+    p.add_argument("--time-budget-s", type=float,
+                   help="wall-time budget of the training loop (LR schedule follows it)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="export folder (models/); no export without it")
+    p.add_argument("--run-dir", required=True, help="folder for checkpoint.pt and summary.json")
+    p.add_argument("--resume", help="checkpoint.pt to start from (with --epochs 0: re-export)")
+    p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
+    return p.parse_args(argv)
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def lr_factor(progress: float, step: int, warmup: int, final_frac: float) -> float:
+    """Linear warm-up over `warmup` steps, then cosine decay from 1 to `final_frac` as
+    `progress` goes from 0 to 1 (a multiplier of the peak LR)."""
+    if step < warmup:
+        return (step + 1) / warmup
+    t = min(1.0, max(0.0, progress))
+    return final_frac + (1.0 - final_frac) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+@torch.no_grad()
+def z_loss(model: TacoMLP, x: torch.Tensor, z: torch.Tensor, batch: int = 8192) -> float:
+    """Mean squared error in the standardised target space (the training loss)."""
+    model.eval()
+    total = 0.0
+    for i in range(0, len(x), batch):
+        total += float(((model.normalized(x[i:i + batch]) - z[i:i + batch]) ** 2).sum())
+    return total / z.numel()
+
+
+def fit(model, x_tr, z_tr, x_val, z_val, args, history):
+    """Adam over `args.epochs` epochs with a warm-up + cosine LR schedule; appends one record
+    per epoch to `history`.
+
+    With `args.time_budget_s`, the schedule's progress is max(steps done / steps planned,
+    seconds spent in training steps / budget) and training stops when it reaches 1, so the run
+    ends on time with a fully annealed LR even on a loaded machine (the epochs actually run are
+    recorded). The per-epoch validation pass is not counted in the budget, so that runs of
+    different sizes get the same training compute per sample.
+    """
+    n = len(x_tr)
+    steps_per_epoch = math.ceil(n / args.batch)
+    total_steps = args.epochs * steps_per_epoch
+    warmup = min(args.warmup_steps, max(1, total_steps // 20))  # short runs: 5 % warm-up
+    budget = args.time_budget_s or float("inf")
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    gen = torch.Generator().manual_seed(args.seed)
+    t0, t_train, step, done = time.time(), 0.0, 0, False
+    while not done and step < total_steps:
+        model.train()
+        perm = torch.randperm(n, generator=gen)
+        run, seen = 0.0, 0
+        t_epoch = time.time()
+        for i in range(0, n, args.batch):
+            progress = max(step / total_steps, (t_train + time.time() - t_epoch) / budget)
+            if progress >= 1.0:
+                done = True
+                break
+            lr = args.lr * lr_factor(progress, step, warmup, args.lr_final)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            idx = perm[i:i + args.batch]
+            loss = ((model.normalized(x_tr[idx]) - z_tr[idx]) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            run += loss.item() * len(idx)
+            seen += len(idx)
+        t_train += time.time() - t_epoch
+        if seen == 0:
+            break
+        rec = {"epoch": round(step / steps_per_epoch, 3), "train_loss": run / seen,
+               "val_loss": z_loss(model, x_val, z_val), "lr_end": lr,
+               "train_s": round(t_train, 1), "elapsed_s": round(time.time() - t0, 1)}
+        history.append(rec)
+        log(f"epoch {rec['epoch']:7.3f}  train {rec['train_loss']:.5f}  val {rec['val_loss']:.5f}"
+            f"  lr {rec['lr_end']:.2e}  {rec['elapsed_s']:.0f} s")
+    return time.time() - t0, step
+
+
+def evaluate(model, val, penalty, baseline, w, rank=None) -> dict:
+    """Validation metrics in physical units (see README: all rows with the crash-target rule,
+    and non-crashed rows only), cost J metrics, and ranking quality on the ranking set."""
+    c_val = D.targets(val, penalty)
+    pred = E.torch_predict(model, val.x)
+    ok = ~val.crashed
+    out = {
+        "dataset": D.dataset_info(val),
+        "cost_weights": list(map(float, w)),
+        "all_rows": M.regression_metrics(pred, c_val, baseline, D.MEASURE_NAMES),
+        "non_crashed_rows": M.regression_metrics(pred[ok], c_val[ok], baseline, D.MEASURE_NAMES),
+        "cost_all_rows": M.cost_metrics(pred, c_val, baseline, w),
+        "cost_non_crashed_rows": M.cost_metrics(pred[ok], c_val[ok], baseline, w),
+    }
+    if rank is not None:
+        rp = E.torch_predict(model, rank.x)
+        out["ranking"] = {"dataset": D.dataset_info(rank),
+                          **M.ranking_metrics(rp, rank.measures, rank.crashed,
+                                              rank.gains_per_state, w)}
+    return out
+
+
+def plot_training_curve(history, path, title):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(ep, [h["train_loss"] for h in history], "o-", ms=3, label="train")
+    ax.plot(ep, [h["val_loss"] for h in history], "s-", ms=3, label="validation (seed 3)")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE, standardised targets")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_cost_scatter(pred_j, true_j, path, title, n=20000, seed=0):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    idx = np.random.default_rng(seed).choice(len(true_j), min(n, len(true_j)), replace=False)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.scatter(true_j[idx], pred_j[idx], s=1, alpha=0.3)
+    lo = max(1e-3, min(true_j[idx].min(), pred_j[idx].min()))
+    hi = max(true_j[idx].max(), pred_j[idx].max())
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("true J = wᵀc")
+    ax.set_ylabel("predicted J")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    os.makedirs(args.run_dir, exist_ok=True)
+    command = " ".join(shlex.quote(a) for a in [os.path.basename(sys.executable), "-m",
+                                                "models.train.train", *(argv or sys.argv[1:])])
+    verify = not args.no_verify
+    log(f"loading {args.data} ({args.model})")
+    train = D.load_dataset(args.data, args.model, verify, args.limit)
+    val = D.load_dataset(args.val, args.model, verify, args.val_limit)
+    rank = D.load_dataset(args.rank, args.model, verify) if args.rank else None
+    if val.manifest["checksum"] == train.manifest["checksum"]:
+        raise SystemExit("--val must be a different dataset from --data")
+    bounds = train.manifest["config"]["gain_bounds"]
+    for other in [val] + ([rank] if rank else []):
+        if other.manifest["config"]["gain_bounds"] != bounds:
+            raise SystemExit(f"{other.path}: gain bounds differ from the training set's")
+
+    penalty = D.crash_penalty(train.measures, train.crashed)
+    c_tr = D.targets(train, penalty)
+    baseline = c_tr.mean(axis=0, dtype=np.float64)  # the predict-the-mean baseline
+    transform = TargetTransform(args.target_transform, c_tr)
+    model = build_model(train.x, c_tr, transform)
+    history = []
+    if args.resume:
+        ckpt = torch.load(args.resume, weights_only=False)
+        model.load_state_dict(ckpt["state_dict"])
+        history = ckpt["history"]
+        log(f"resumed {args.resume} after {len(history)} epochs")
+
+    def to_z(c):
+        z = (transform(c) - model.y_mean.double().numpy()) / model.y_std.double().numpy()
+        return torch.from_numpy(z.astype(np.float32))
+
+    x_tr, z_tr = torch.from_numpy(train.x), to_z(c_tr)
+    x_val, z_val = torch.from_numpy(val.x), to_z(D.targets(val, penalty))
+    if args.epoch_val_limit:
+        x_val, z_val = x_val[:args.epoch_val_limit], z_val[:args.epoch_val_limit]
+    n_params = sum(p.numel() for p in model.parameters())
+    log(f"{train.samples} train / {val.samples} val samples, D={model.d_in}, {n_params} parameters,"
+        f" {args.epochs} epochs of {math.ceil(train.samples / args.batch)} steps")
+    wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history) \
+        if args.epochs > 0 else (0.0, 0)
+    prev = torch.load(args.resume, weights_only=False) if args.resume else {}
+    wall_total = prev.get("wall_time_s", 0.0) + wall
+    steps_total = prev.get("steps", 0) + steps
+    torch.save({"state_dict": model.state_dict(), "history": history, "wall_time_s": wall_total,
+                "steps": steps_total, "args": vars(args)},
+               os.path.join(args.run_dir, "checkpoint.pt"))
+
+    log("evaluating")
+    validation = evaluate(model, val, penalty, baseline, args.cost_weights, rank)
+    training = {
+        "epochs": round(steps_total / math.ceil(train.samples / args.batch), 3),
+        "steps": steps_total,
+        "epochs_planned": args.epochs,
+        "time_budget_s": args.time_budget_s,
+        "batch": args.batch,
+        "lr": args.lr,
+        "lr_schedule": f"linear warm-up over min({args.warmup_steps}, 5 % of planned) steps, "
+                       f"then cosine decay per "
+                       f"step to {args.lr_final} x lr over max(step fraction, training-time "
+                       f"budget fraction)",
+        "optimizer": "Adam (betas 0.9, 0.999, no weight decay)",
+        "loss": "MSE on standardised transformed targets",
+        "target_transform": transform.describe(),
+        "crash_penalty": dict(zip(D.MEASURE_NAMES, map(float, penalty))),
+        "hidden": list(model.hidden),
+        "parameters": n_params,
+        "wall_time_s": round(wall_total, 1),
+        "threads": args.threads,
+        "torch_version": torch.__version__,
+        "numpy_version": np.__version__,
+        "python_version": platform.python_version(),
+        "seed": args.seed,
+        "command": command,
+        "history": history,
+    }
+    summary = {"model": args.model, "train_samples": train.samples,
+               "validation": validation, "training": training}
+    E.write_json(os.path.join(args.run_dir, "summary.json"), summary)
+    log(f"val mean R² {validation['non_crashed_rows']['mean_r2']:.4f} (non-crashed), "
+        f"J R² {validation['cost_all_rows']['r2']:.4f}"
+        + (f", rank Spearman mean {validation['ranking']['spearman_mean']:.4f}" if rank else ""))
+
+    if args.out:
+        export(args, model, train, val, validation, training)
+    return summary
+
+
+def export(args, model, train, val, validation, training) -> None:
+    name = args.model
+    onnx_name = f"{name}.onnx"
+    onnx_path = os.path.join(args.out, onnx_name)
+    os.makedirs(os.path.join(args.out, "plots"), exist_ok=True)
+    log(f"exporting {onnx_path}")
+    E.export_onnx(model, onnx_path)
+    bounds = train.manifest["config"]["gain_bounds"]
+    rng = np.random.default_rng(12345)
+    parity = E.check_parity(model, onnx_path, E.parity_batches(val.x, bounds, rng))
+    log(f"onnxruntime parity: {parity}")
+    validation = {**validation, "onnxruntime_parity": parity}
+    cfg = train.manifest["config"]
+    meta = {
+        "format": E.METADATA_FORMAT,
+        "name": name,
+        "onnx": onnx_name,
+        "input_name": "x",
+        "output_name": "c",
+        "input_dim": model.d_in,
+        "input_layout": D.INPUT_LAYOUTS[name],
+        "output_names": D.MEASURE_NAMES,
+        "output_units": D.MEASURE_UNITS,
+        "gain_bounds": bounds,
+        "default_cost_weights": list(map(float, args.cost_weights)),
+        "horizon_steps": cfg["horizon_steps"],
+        "dt_s": cfg["dt_s"],
+        "lookahead_points": D.LOOKAHEAD_POINTS,
+        "lookahead_dt_s": cfg["lookahead_dt_s"],
+        "quaternion_order": "xyzw",
+        "crash_target_rule": D.CRASH_TARGET_RULE,
+        "dataset": D.dataset_info(train),
+        "validation": validation,
+        "training": training,
+    }
+    assert len(meta["input_layout"]) == meta["input_dim"]
+    E.write_json(os.path.join(args.out, f"{name}.json"), meta)
+    inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)
+    E.write_fixture(model, os.path.join(args.out, "fixtures", f"{name}_parity.json"),
+                    onnx_name, inputs)
+    title = {"full": "Full (g, o, τ̄)", "notraj": "No-Traj (g, o, pos_err)"}[name]
+    plot_training_curve(training["history"], os.path.join(args.out, "plots",
+                                                          f"{name}_training.png"), title)
+    penalty = np.array(list(training["crash_penalty"].values()), dtype=np.float32)
+    w = np.asarray(args.cost_weights)
+    plot_cost_scatter(E.torch_predict(model, val.x) @ w, D.targets(val, penalty) @ w,
+                      os.path.join(args.out, "plots", f"{name}_cost_scatter.png"),
+                      f"{title}: validation J")
+    log("done")
+
+
+if __name__ == "__main__":
+    main()
