@@ -117,8 +117,8 @@ def main(argv=None):
                     *(["--time-budget-s", str(a.budget_s_per_1m * n / 1e6)]
                       if a.budget_s_per_1m else [])])
     rows = collect(sorted(glob.glob(os.path.join(a.run_root, "*"))) + a.extra_run)
-    write_json(os.path.join(a.out, "learning_curve.json"), {"runs": rows})
     os.makedirs(os.path.join(a.out, "plots"), exist_ok=True)
+    write_json(os.path.join(a.out, "learning_curve.json"), {"runs": rows})
     plot(rows, os.path.join(a.out, "plots", "learning_curve.png"))
     for r in rows:
         print(json.dumps(r))

@@ -4,7 +4,7 @@ Example (from the repository root):
 
     /work/venv-torch/bin/python -m models.train.train --model full \
         --data /work/data/train1m --val /work/data/val --rank /work/data/rank \
-        --epochs 24 --out models --run-dir /work/runs/full
+        --epochs 30 --time-budget-s 3000 --out models --run-dir /work/runs/full
 
 Writes, with --out: <out>/<model>.onnx, <out>/<model>.json (metadata),
 <out>/fixtures/<model>_parity.json and <out>/plots/<model>_*.png. Always writes
@@ -42,7 +42,7 @@ def parse_args(argv=None):
     p.add_argument("--epoch-val-limit", type=int,
                    help="per-epoch validation loss on the first N validation rows only "
                         "(final metrics always use all of them)")
-    p.add_argument("--epochs", type=int, default=24)
+    p.add_argument("--epochs", type=int, default=18)
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (Adam)")
     p.add_argument("--lr-final", type=float, default=1e-2, help="final LR as a fraction of --lr")
