@@ -162,6 +162,9 @@ def plot_training_curve(history, path, title):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # a time-budgeted run ends with a short partial epoch whose train loss is noise: drop it
+    if len(history) > 1 and history[-1]["epoch"] - history[-2]["epoch"] < 0.25:
+        history = history[:-1]
     ep = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(ep, [h["train_loss"] for h in history], "o-", ms=3, label="train")
