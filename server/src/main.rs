@@ -121,6 +121,9 @@ fn main() -> ExitCode {
 }
 
 async fn run(listen: &str, engine: Engine, config: ServeConfig) -> Result<(), String> {
+    // Install the signal handlers before announcing the address: a SIGINT/SIGTERM that
+    // arrives right after `listening on` must drain, not kill the process.
+    let shutdown = shutdown_signal()?;
     let listener = tokio::net::TcpListener::bind(listen)
         .await
         .map_err(|e| format!("cannot listen on {listen}: {e}"))?;
@@ -134,33 +137,22 @@ async fn run(listen: &str, engine: Engine, config: ServeConfig) -> Result<(), St
             .map_err(|e| format!("writing to stdout: {e}"))?;
     }
     tracing::info!(%addr, "serving taco.v1.GainTuner, grpc.health.v1.Health, reflection");
-    taco_server::serve(engine, config, listener, shutdown_signal())
+    taco_server::serve(engine, config, listener, shutdown)
         .await
         .map_err(|e| e.to_string())
 }
 
-/// Completes on SIGINT or SIGTERM.
-async fn shutdown_signal() {
+/// Registers the SIGINT and SIGTERM handlers now; the future completes on either.
+fn shutdown_signal() -> Result<impl std::future::Future<Output = ()> + Send + 'static, String> {
     use tokio::signal::unix::{SignalKind, signal};
-    let term = async {
-        match signal(SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "cannot listen for SIGTERM");
-                std::future::pending::<()>().await;
-            }
+    let mut term =
+        signal(SignalKind::terminate()).map_err(|e| format!("cannot listen for SIGTERM: {e}"))?;
+    let mut int =
+        signal(SignalKind::interrupt()).map_err(|e| format!("cannot listen for SIGINT: {e}"))?;
+    Ok(async move {
+        tokio::select! {
+            _ = int.recv() => tracing::info!("SIGINT"),
+            _ = term.recv() => tracing::info!("SIGTERM"),
         }
-    };
-    let int = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::error!(error = %e, "cannot listen for SIGINT");
-            std::future::pending::<()>().await;
-        }
-    };
-    tokio::select! {
-        () = int => tracing::info!("SIGINT"),
-        () = term => tracing::info!("SIGTERM"),
-    }
+    })
 }

@@ -138,3 +138,17 @@ async fn sigint_exits_0() {
         .unwrap();
     assert!(status.success(), "exit status {status}");
 }
+
+/// Regression (CI stop 8): a SIGINT that arrives right after `listening on`, before the first
+/// request, used to hit the default disposition because the handler was installed lazily.
+#[tokio::test]
+async fn sigint_right_after_listening_exits_0() {
+    for _ in 0..3 {
+        let mut server = start("tiny_notraj.json", &[]);
+        server.signal(SIGINT);
+        let status = tokio::task::spawn_blocking(move || server.wait_exit(Duration::from_secs(15)))
+            .await
+            .unwrap();
+        assert!(status.success(), "exit status {status}");
+    }
+}
