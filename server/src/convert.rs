@@ -167,6 +167,8 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         lookahead_dt_s: *lookahead_dt_s,
         default_budget: Some(budget_to_pb(default_budget)),
         max_vehicles_per_request: u32::try_from(limits.max_vehicles).unwrap_or(u32::MAX),
+        supports_adaptation: false,
+        max_trajectory_pieces: 0,
     }
 }
 

@@ -113,4 +113,22 @@ impl GainTuner for TunerService {
     ) -> Result<Response<pb::ModelInfo>, Status> {
         Ok(Response::new((*self.info).clone()))
     }
+
+    type TuneStreamStream = std::pin::Pin<
+        Box<dyn tokio_stream::Stream<Item = Result<pb::TuneStreamResponse, Status>> + Send>,
+    >;
+
+    async fn tune_stream(
+        &self,
+        _request: Request<tonic::Streaming<pb::TuneStreamRequest>>,
+    ) -> Result<Response<Self::TuneStreamStream>, Status> {
+        Err(Status::unimplemented("TuneStream: work in progress"))
+    }
+
+    async fn adapt_trajectory(
+        &self,
+        _request: Request<pb::AdaptTrajectoryRequest>,
+    ) -> Result<Response<pb::AdaptTrajectoryResponse>, Status> {
+        Err(Status::unimplemented("AdaptTrajectory: work in progress"))
+    }
 }
