@@ -5,6 +5,12 @@ one float32 input "x" of shape [batch, D] and one float32 output "c" of shape [b
 physical units; metadata JSON `<name>.json` next to it; fixtures
 `fixtures/<name>_parity.json` = {"model", "input_dim", "inputs", "outputs"} with the PyTorch
 module's outputs for 32 input rows.
+
+Optional gradient graph (models/train/grad.py, metadata field `grad_onnx`): `<name>_grad.onnx`
+with inputs "x" float32 [batch, D] and "w" float32 [batch, 8] and outputs "c" [batch, 8] (as
+above), "cost" [batch] (= Σ w·c) and "dcost_dx" [batch, D] (∂cost/∂x, backward written by
+hand); fixture `fixtures/<name>_grad_parity.json` = {"model", "input_dim", "inputs", "w", "c",
+"cost", "dcost_dx"}.
 """
 
 from __future__ import annotations

@@ -186,7 +186,8 @@ pub fn weights_to_pb(w: &[f64; 8]) -> pb::CostWeights {
     pb::CostWeights { values: w.to_vec() }
 }
 
-fn observation(s: Option<pb::VehicleState>, field: &str) -> Result<Observation> {
+/// Wire vehicle state → observation (finite, bounded, unit quaternion); `field` prefixes errors.
+pub fn observation_from_pb(s: Option<pb::VehicleState>, field: &str) -> Result<Observation> {
     let pb::VehicleState {
         velocity_world_m_s,
         attitude,
@@ -381,7 +382,7 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
             format!("longer than {MAX_VEHICLE_ID_BYTES} bytes"),
         ));
     }
-    let obs = observation(state, "state")?;
+    let obs = observation_from_pb(state, "state")?;
     let (l, t) = split_vq(r);
     let reference = reference(l, t, "")?;
     Ok(VehicleQuery {
@@ -400,7 +401,7 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
         reference: rf,
     } = r;
     let g = gains_from_pb(gains, "gains")?;
-    let obs = observation(state, "state")?;
+    let obs = observation_from_pb(state, "state")?;
     let (l, t) = split_row(rf);
     Ok((
         g,

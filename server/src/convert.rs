@@ -4,13 +4,15 @@
 use std::time::Duration;
 
 use taco_proto::{
-    ConversionError, gains_to_pb, measures_to_pb, pb, prediction_row_from_pb,
-    vehicle_query_from_pb, weights_to_pb,
+    ConversionError, gains_from_pb, gains_to_pb, measures_to_pb, observation_from_pb, pb,
+    polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb, vehicle_query_from_pb,
+    weights_from_pb, weights_to_pb,
 };
+use taco_tuner::adapt::AdaptConfig;
 
 use crate::engine::{
-    Budget, BudgetRequest, GAIN_NAMES, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, Work,
+    AdaptOutcome, AdaptRequest, Budget, BudgetRequest, GAIN_NAMES, GainChoice, Limits, ModelInfo,
+    OptimizeOutcome, OptimizeRequest, PredictOutcome, PredictionRow, Work,
 };
 use crate::error::ServerError;
 
@@ -102,21 +104,170 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         compute_ms: ms(w.compute),
         forward_passes: u32::try_from(w.forward_passes).unwrap_or(u32::MAX),
         rows_evaluated: w.rows_evaluated as u64,
+        coalesced_requests: u32::try_from(w.coalesced_requests).unwrap_or(u32::MAX),
+    }
+}
+
+fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
+    let GainChoice {
+        vehicle_id,
+        gains,
+        predicted,
+        cost,
+    } = c;
+    pb::GainChoice {
+        vehicle_id,
+        gains: Some(gains_to_pb(&gains)),
+        predicted: Some(measures_to_pb(&predicted)),
+        predicted_cost: cost,
+    }
+}
+
+/// One TuneStream message → a one-vehicle OptimizeGains request (fields under `query`).
+pub fn stream_request(
+    msg: pb::TuneStreamRequest,
+    _limits: &Limits,
+) -> Result<OptimizeRequest, ServerError> {
+    let pb::TuneStreamRequest {
+        sequence: _,
+        query,
+        budget,
+        seed,
+    } = msg;
+    let query = query.ok_or_else(|| ServerError::invalid("query", "required"))?;
+    let vehicle = vehicle_query_from_pb(query).map_err(|e| e.under("query"))?;
+    Ok(OptimizeRequest {
+        vehicles: vec![vehicle],
+        budget: budget_from_pb(budget)?,
+        seed,
+    })
+}
+
+pub fn stream_response(
+    sequence: u64,
+    out: OptimizeOutcome,
+    queue: Duration,
+) -> pb::TuneStreamResponse {
+    let OptimizeOutcome { choices, work } = out;
+    pb::TuneStreamResponse {
+        sequence,
+        result: choices
+            .into_iter()
+            .next()
+            .map(|c| pb::tune_stream_response::Result::Choice(choice_to_pb(c))),
+        timing: Some(timing_to_pb(queue, &work)),
+    }
+}
+
+/// Validates and converts an AdaptTrajectory request; zero step settings take the defaults.
+pub fn adapt_request(
+    req: pb::AdaptTrajectoryRequest,
+    limits: &Limits,
+) -> Result<AdaptRequest, ServerError> {
+    let pb::AdaptTrajectoryRequest {
+        trajectory,
+        state,
+        start_time_s,
+        gains,
+        weights,
+        steps,
+        step_size,
+        max_step_m,
+        eval_period_s,
+        optimize_gains,
+        budget,
+        seed,
+    } = req;
+    if let Some(t) = &trajectory
+        && t.pieces.len() > limits.max_trajectory_pieces
+    {
+        return Err(ServerError::invalid(
+            "trajectory.pieces",
+            format!(
+                "{} pieces exceed the server's limit of {}",
+                t.pieces.len(),
+                limits.max_trajectory_pieces
+            ),
+        ));
+    }
+    let trajectory = polynomial_from_pb(trajectory, "trajectory")?;
+    let obs = observation_from_pb(state, "state")?;
+    if obs.pos_world_m.is_none() {
+        return Err(ServerError::invalid(
+            "state.position_world_m",
+            "required for adaptation",
+        ));
+    }
+    let gains = gains_from_pb(gains, "gains")?;
+    let weights = weights_from_pb(weights, "weights")?;
+    let d = AdaptConfig::default();
+    let real = |v: f64, name: &str, default: f64| -> Result<f64, ServerError> {
+        if !v.is_finite() || v < 0.0 {
+            Err(ServerError::invalid(
+                name,
+                format!("must be finite and >= 0 (0 = default), got {v}"),
+            ))
+        } else if v == 0.0 {
+            Ok(default)
+        } else {
+            Ok(v)
+        }
+    };
+    if !start_time_s.is_finite() {
+        return Err(ServerError::invalid(
+            "start_time_s",
+            format!("must be finite, got {start_time_s}"),
+        ));
+    }
+    Ok(AdaptRequest {
+        trajectory,
+        obs,
+        start_time_s,
+        gains,
+        weights,
+        config: AdaptConfig {
+            steps: if steps == 0 { d.steps } else { steps as usize },
+            step_size: real(step_size, "step_size", d.step_size)?,
+            max_step_m: real(max_step_m, "max_step_m", d.max_step_m)?,
+            eval_period_s: real(eval_period_s, "eval_period_s", d.eval_period_s)?,
+        },
+        optimize_gains,
+        budget: budget_from_pb(budget)?,
+        seed,
+    })
+}
+
+pub fn adapt_response(out: AdaptOutcome, queue: Duration) -> pb::AdaptTrajectoryResponse {
+    let AdaptOutcome {
+        adapted,
+        gains,
+        work,
+    } = out;
+    let taco_tuner::adapt::Adapted {
+        trajectory,
+        initial_cost,
+        final_cost,
+        cost_per_step,
+        evaluation_points,
+        max_constraint_residual,
+        first_gradient_norm: _,
+    } = adapted;
+    pb::AdaptTrajectoryResponse {
+        trajectory: Some(polynomial_to_pb(&trajectory)),
+        initial_predicted_cost: initial_cost,
+        final_predicted_cost: final_cost,
+        cost_per_step,
+        evaluation_points: u32::try_from(evaluation_points).unwrap_or(u32::MAX),
+        max_constraint_residual,
+        gains: Some(choice_to_pb(gains)),
+        timing: Some(timing_to_pb(queue, &work)),
     }
 }
 
 pub fn optimize_response(out: OptimizeOutcome, queue: Duration) -> pb::OptimizeGainsResponse {
     let OptimizeOutcome { choices, work } = out;
     pb::OptimizeGainsResponse {
-        choices: choices
-            .into_iter()
-            .map(|c| pb::GainChoice {
-                vehicle_id: c.vehicle_id,
-                gains: Some(gains_to_pb(&c.gains)),
-                predicted: Some(measures_to_pb(&c.predicted)),
-                predicted_cost: c.cost,
-            })
-            .collect(),
+        choices: choices.into_iter().map(choice_to_pb).collect(),
         timing: Some(timing_to_pb(queue, &work)),
     }
 }
@@ -144,6 +295,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         lookahead_dt_s,
         default_budget,
         limits,
+        supports_adaptation,
     } = info;
     pb::ModelInfo {
         name: name.clone(),
@@ -167,8 +319,8 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         lookahead_dt_s: *lookahead_dt_s,
         default_budget: Some(budget_to_pb(default_budget)),
         max_vehicles_per_request: u32::try_from(limits.max_vehicles).unwrap_or(u32::MAX),
-        supports_adaptation: false,
-        max_trajectory_pieces: 0,
+        supports_adaptation: *supports_adaptation,
+        max_trajectory_pieces: u32::try_from(limits.max_trajectory_pieces).unwrap_or(u32::MAX),
     }
 }
 

@@ -4,15 +4,18 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use taco_model::{ModelError, Predictor, PredictorConfig};
+use taco_model::{ModelError, ModelKind, Predictor, PredictorConfig};
 use taco_sim::control::Gains;
+use taco_sim::traj::PiecewisePolynomial;
+use taco_tuner::adapt::{AdaptConfig, AdaptError, AdaptProblem, Adapted};
 use taco_tuner::{
-    BatchPredictor, ContextKind, GainBounds, NUM_GAINS, NUM_MEASURES, Query, SearchConfig,
-    SearchError, VehicleQuery,
+    BatchPredictor, ContextKind, GainBounds, NUM_GAINS, NUM_MEASURES, Query, RngStream,
+    SearchConfig, SearchError, VehicleQuery,
 };
+use taco_tuner::{Observation, Reference};
 
 use crate::error::ServerError;
-use crate::predictor::ModelPredictor;
+use crate::predictor::{GradModel, ModelPredictor};
 
 /// Gain names as the API spells them (fields of `taco.v1.Gains`), in gain order.
 pub const GAIN_NAMES: [&str; NUM_GAINS] = [
@@ -29,6 +32,8 @@ pub struct Limits {
     /// Candidate rows of one search round (vehicles × (N + N_r)); bounds the memory of a
     /// request.
     pub max_round_rows: usize,
+    /// Pieces of an AdaptTrajectory trajectory (the null-space basis costs O(pieces³)).
+    pub max_trajectory_pieces: usize,
 }
 
 impl Default for Limits {
@@ -37,6 +42,7 @@ impl Default for Limits {
             max_vehicles: 256,
             max_rows: 65_536,
             max_round_rows: 1 << 18,
+            max_trajectory_pieces: 64,
         }
     }
 }
@@ -73,6 +79,7 @@ impl Limits {
             (self.max_vehicles, "max_vehicles"),
             (self.max_rows, "max_rows"),
             (self.max_round_rows, "max_round_rows"),
+            (self.max_trajectory_pieces, "max_trajectory_pieces"),
         ] {
             if v == 0 {
                 return Err(ServerError::invalid(
@@ -101,7 +108,6 @@ impl Default for Budget {
             perturbations,
             iterations,
             perturbation_std,
-            seed: _,
         } = SearchConfig::default();
         Self {
             uniform_samples,
@@ -148,6 +154,26 @@ pub struct OptimizeRequest {
     pub seed: Option<u64>,
 }
 
+/// A validated OptimizeGains request: its search queries and resolved budget.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedOptimize {
+    ids: Vec<String>,
+    queries: Vec<Query>,
+    cfg: SearchConfig,
+    /// Candidate rows per refinement round (vehicles × (N + N_r)).
+    round_rows: usize,
+}
+
+impl PreparedOptimize {
+    pub fn vehicles(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn round_rows(&self) -> usize {
+        self.round_rows
+    }
+}
+
 /// The chosen gains of one vehicle.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GainChoice {
@@ -163,7 +189,10 @@ pub struct GainChoice {
 pub struct Work {
     pub compute: Duration,
     pub forward_passes: usize,
+    /// Rows evaluated for this request's vehicles.
     pub rows_evaluated: usize,
+    /// Requests that shared the forward passes (1: ran alone).
+    pub coalesced_requests: usize,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -187,6 +216,30 @@ pub struct PredictOutcome {
     pub work: Work,
 }
 
+/// AdaptTrajectory in domain terms (the trajectory, state, gains and optional weights are in
+/// `problem`; `None` weights take the model's defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdaptRequest {
+    pub trajectory: PiecewisePolynomial,
+    pub obs: Observation,
+    pub start_time_s: f64,
+    pub gains: Gains,
+    pub weights: Option<[f64; NUM_MEASURES]>,
+    pub config: AdaptConfig,
+    pub optimize_gains: bool,
+    pub budget: BudgetRequest,
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdaptOutcome {
+    pub adapted: Adapted,
+    /// The request's gains (or the search's choice) with their prediction at t₀ on the adapted
+    /// trajectory.
+    pub gains: GainChoice,
+    pub work: Work,
+}
+
 /// What GetModelInfo reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelInfo {
@@ -204,12 +257,15 @@ pub struct ModelInfo {
     pub lookahead_dt_s: f64,
     pub default_budget: Budget,
     pub limits: Limits,
+    pub supports_adaptation: bool,
 }
 
 /// The predictor plus everything needed to answer requests.
 #[derive(Debug)]
 pub struct Engine {
     predictor: ModelPredictor,
+    /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
+    gradient: Option<GradModel>,
     kind: ContextKind,
     bounds: GainBounds,
     default_weights: [f64; NUM_MEASURES],
@@ -224,6 +280,24 @@ fn model_version(meta: &taco_model::ModelMetadata) -> String {
         .map(|c| format!("dataset:{c}"))
         .or_else(|| s(&meta.training, "run"))
         .unwrap_or_else(|| "unversioned".into())
+}
+
+/// Every gain within the model's bounds, else INVALID_ARGUMENT `{field}.{gain}`.
+fn check_gain_bounds(
+    bounds: &GainBounds,
+    g: &[f64; NUM_GAINS],
+    field: &str,
+) -> Result<(), ServerError> {
+    for (k, v) in g.iter().enumerate() {
+        let [lo, hi] = bounds.0[k];
+        if !(lo..=hi).contains(v) {
+            return Err(ServerError::invalid(
+                format!("{field}.{}", GAIN_NAMES[k]),
+                format!("{v} is outside the model's bounds [{lo}, {hi}]"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn search_error(e: SearchError<ModelError>) -> ServerError {
@@ -259,6 +333,11 @@ impl Engine {
 
     pub fn new(predictor: Predictor, config: EngineConfig) -> Result<Self, ServerError> {
         config.limits.validate()?;
+        let gradient = if predictor.has_gradient() && predictor.kind() == ModelKind::Full {
+            Some(GradModel::new(predictor.cost_gradient()?))
+        } else {
+            None
+        };
         let predictor = ModelPredictor::new(predictor);
         let kind = predictor.context_kind();
         if predictor.input_dim() != NUM_GAINS + kind.len() {
@@ -274,7 +353,6 @@ impl Engine {
             perturbations: b.perturbations,
             iterations: b.iterations,
             perturbation_std: b.perturbation_std,
-            seed: 0,
         }
         .validate::<ModelError>()
         .map_err(|e| match e {
@@ -303,9 +381,11 @@ impl Engine {
             lookahead_dt_s: meta.lookahead_dt_s,
             default_budget: config.default_budget,
             limits: config.limits,
+            supports_adaptation: gradient.is_some(),
         };
         Ok(Self {
             predictor,
+            gradient,
             kind,
             bounds,
             default_weights,
@@ -331,9 +411,9 @@ impl Engine {
             .map_err(|e| ServerError::invalid(format!("{outer}.{}", e.field), e.msg))
     }
 
-    /// Chooses gains for every vehicle by batched random search.
-    pub fn optimize(&mut self, req: OptimizeRequest) -> Result<OptimizeOutcome, ServerError> {
-        let start = Instant::now();
+    /// Validates an OptimizeGains request and builds its search queries (vehicle `i` draws
+    /// from the RNG stream (seed, i)), without touching the predictor.
+    pub fn prepare_optimize(&self, req: OptimizeRequest) -> Result<PreparedOptimize, ServerError> {
         let OptimizeRequest {
             vehicles,
             budget,
@@ -347,7 +427,6 @@ impl Engine {
             perturbations: b.perturbations,
             iterations: b.iterations,
             perturbation_std: b.perturbation_std,
-            seed: seed.unwrap_or(0),
         };
         cfg.validate::<ModelError>().map_err(search_error)?;
         let per_round = if cfg.iterations == 0 {
@@ -369,6 +448,8 @@ impl Engine {
                 ));
             }
         }
+        let seed = seed.unwrap_or(0);
+        let round_rows = vehicles.len() * per_round;
         let queries = vehicles
             .iter()
             .enumerate()
@@ -376,37 +457,252 @@ impl Engine {
                 Ok(Query {
                     context: self.context(v, &format!("vehicles[{i}]"))?,
                     weights: v.weights.unwrap_or(self.default_weights),
+                    rng: RngStream::new(seed, i as u64),
                 })
             })
             .collect::<Result<Vec<_>, ServerError>>()?;
+        Ok(PreparedOptimize {
+            ids: vehicles.into_iter().map(|v| v.vehicle_id).collect(),
+            queries,
+            cfg,
+            round_rows,
+        })
+    }
+
+    /// Chooses gains for every vehicle by batched random search.
+    pub fn optimize(&mut self, req: OptimizeRequest) -> Result<OptimizeOutcome, ServerError> {
+        let prepared = self.prepare_optimize(req)?;
+        self.optimize_batch(vec![prepared])
+            .pop()
+            .unwrap_or_else(|| Err(ServerError::Internal("no outcome".into())))
+    }
+
+    /// Runs prepared requests, coalescing those with the same budget into shared forward
+    /// passes (at most `max_round_rows` candidate rows per round and group). Results are in
+    /// input order and identical to running each request alone (per-vehicle RNG streams).
+    pub fn optimize_batch(
+        &mut self,
+        reqs: Vec<PreparedOptimize>,
+    ) -> Vec<Result<OptimizeOutcome, ServerError>> {
+        let mut out: Vec<Option<Result<OptimizeOutcome, ServerError>>> =
+            (0..reqs.len()).map(|_| None).collect();
+        // Groups of request indices with equal budgets, each within the round-row limit.
+        let mut groups: Vec<(SearchConfig, usize, Vec<usize>)> = Vec::new();
+        for (i, r) in reqs.iter().enumerate() {
+            let max = self.config.limits.max_round_rows;
+            match groups
+                .iter_mut()
+                .find(|(cfg, rows, _)| *cfg == r.cfg && rows + r.round_rows <= max)
+            {
+                Some((_, rows, members)) => {
+                    *rows += r.round_rows;
+                    members.push(i);
+                }
+                None => groups.push((r.cfg, r.round_rows, vec![i])),
+            }
+        }
+        for (cfg, _, members) in groups {
+            let start = Instant::now();
+            let queries: Vec<Query> = members
+                .iter()
+                .flat_map(|&i| reqs[i].queries.iter().cloned())
+                .collect();
+            match taco_tuner::search(&mut self.predictor, &self.bounds, &queries, &cfg) {
+                Ok((choices, stats)) if choices.len() == queries.len() => {
+                    let compute = start.elapsed();
+                    let mut choices = choices.into_iter();
+                    for &i in &members {
+                        let r = &reqs[i];
+                        let mine: Vec<GainChoice> = r
+                            .ids
+                            .iter()
+                            .zip(choices.by_ref())
+                            .map(|(id, c)| GainChoice {
+                                vehicle_id: id.clone(),
+                                gains: Gains::from_array(c.gains),
+                                predicted: c.predicted,
+                                cost: c.cost,
+                            })
+                            .collect();
+                        out[i] = Some(Ok(OptimizeOutcome {
+                            work: Work {
+                                compute,
+                                forward_passes: stats.forward_passes,
+                                rows_evaluated: mine.len() * cfg.candidates_per_vehicle(),
+                                coalesced_requests: members.len(),
+                            },
+                            choices: mine,
+                        }));
+                    }
+                }
+                Ok((choices, _)) => {
+                    let msg = format!(
+                        "search returned {} choices for {} vehicles",
+                        choices.len(),
+                        queries.len()
+                    );
+                    for &i in &members {
+                        out[i] = Some(Err(ServerError::Internal(msg.clone())));
+                    }
+                }
+                Err(e) if members.len() == 1 => out[members[0]] = Some(Err(search_error(e))),
+                // A shared search failed: rerun the members alone so that each error names
+                // its own request's fields.
+                Err(_) => {
+                    for &i in &members {
+                        out[i] = Some(self.search_alone(&reqs[i]));
+                    }
+                }
+            }
+        }
+        out.into_iter()
+            .map(|o| o.unwrap_or_else(|| Err(ServerError::Internal("request not run".into()))))
+            .collect()
+    }
+
+    fn search_alone(&mut self, r: &PreparedOptimize) -> Result<OptimizeOutcome, ServerError> {
+        let start = Instant::now();
         let (choices, stats) =
-            taco_tuner::search(&mut self.predictor, &self.bounds, &queries, &cfg)
+            taco_tuner::search(&mut self.predictor, &self.bounds, &r.queries, &r.cfg)
                 .map_err(search_error)?;
-        if choices.len() != vehicles.len() {
+        if choices.len() != r.ids.len() {
             return Err(ServerError::Internal(format!(
                 "search returned {} choices for {} vehicles",
                 choices.len(),
-                vehicles.len()
+                r.ids.len()
             )));
         }
-        let choices = vehicles
-            .into_iter()
-            .zip(choices)
-            .map(|(v, c)| GainChoice {
-                vehicle_id: v.vehicle_id,
-                gains: Gains::from_array(c.gains),
-                predicted: c.predicted,
-                cost: c.cost,
-            })
-            .collect();
         Ok(OptimizeOutcome {
-            choices,
+            choices: r
+                .ids
+                .iter()
+                .zip(choices)
+                .map(|(id, c)| GainChoice {
+                    vehicle_id: id.clone(),
+                    gains: Gains::from_array(c.gains),
+                    predicted: c.predicted,
+                    cost: c.cost,
+                })
+                .collect(),
             work: Work {
                 compute: start.elapsed(),
                 forward_passes: stats.forward_passes,
                 rows_evaluated: stats.rows_evaluated,
+                coalesced_requests: 1,
             },
         })
+    }
+
+    /// Reshapes a trajectory by projected gradient steps on the predicted cost
+    /// ([`taco_tuner::adapt`]); optionally re-picks the gains on the result.
+    pub fn adapt(&mut self, req: AdaptRequest) -> Result<AdaptOutcome, ServerError> {
+        let start = Instant::now();
+        let AdaptRequest {
+            trajectory,
+            obs,
+            start_time_s,
+            gains,
+            weights,
+            config,
+            optimize_gains,
+            budget,
+            seed,
+        } = req;
+        let Some(gradient) = self.gradient.as_mut() else {
+            return Err(ServerError::FailedPrecondition(format!(
+                "AdaptTrajectory needs a Full model with a gradient graph (grad_onnx); the \
+                 loaded model `{}` has none",
+                self.info.name
+            )));
+        };
+        let pieces = trajectory.num_segments();
+        if pieces > self.config.limits.max_trajectory_pieces {
+            return Err(ServerError::invalid(
+                "trajectory.pieces",
+                format!(
+                    "{pieces} pieces exceed the server's limit of {}",
+                    self.config.limits.max_trajectory_pieces
+                ),
+            ));
+        }
+        let g = gains.to_array();
+        check_gain_bounds(&self.bounds, &g, "gains")?;
+        let weights = weights.unwrap_or(self.default_weights);
+        let problem = AdaptProblem {
+            trajectory,
+            obs,
+            start_time_s,
+            gains: g,
+            weights,
+        };
+        let adapted =
+            taco_tuner::adapt::adapt(gradient, &problem, &config).map_err(|e| match e {
+                AdaptError::InvalidArgument { field, msg } => ServerError::invalid(field, msg),
+                AdaptError::Gradient(e) => ServerError::Model(e),
+                AdaptError::Internal(msg) => ServerError::Internal(format!("adaptation: {msg}")),
+            })?;
+        let steps = adapted.cost_per_step.len() + 1;
+        let query = VehicleQuery {
+            vehicle_id: String::new(),
+            obs,
+            reference: Reference::Trajectory {
+                trajectory: std::sync::Arc::new(adapted.trajectory.clone()),
+                t_s: start_time_s,
+            },
+            weights: Some(weights),
+        };
+        let (choice, mut work) = if optimize_gains {
+            let out = self.optimize(OptimizeRequest {
+                vehicles: vec![query],
+                budget,
+                seed,
+            })?;
+            let choice = out.choices.into_iter().next().ok_or_else(|| {
+                ServerError::Internal("the gain search returned no choice".into())
+            })?;
+            (choice, out.work)
+        } else {
+            let out = self.predict(vec![PredictionRow { gains, query }])?;
+            let predicted = out.measures[0];
+            (
+                GainChoice {
+                    vehicle_id: String::new(),
+                    gains,
+                    predicted,
+                    cost: taco_tuner::cost(&weights, &predicted),
+                },
+                out.work,
+            )
+        };
+        work.forward_passes += steps;
+        work.rows_evaluated += steps * adapted.evaluation_points;
+        work.compute = start.elapsed();
+        work.coalesced_requests = 1;
+        Ok(AdaptOutcome {
+            adapted,
+            gains: choice,
+            work,
+        })
+    }
+
+    /// Time of one forward pass of `rows` rows (best of `reps`), for throughput benchmarks.
+    pub fn time_forward(&mut self, rows: usize, reps: usize) -> Result<Duration, ServerError> {
+        let d = self.predictor.input_dim();
+        let mut x = vec![0.1f32; rows * d];
+        // Gains inside their bounds so the rows are ones the search would send.
+        for r in 0..rows {
+            for k in 0..NUM_GAINS {
+                let [lo, hi] = self.bounds.0[k];
+                x[r * d + k] = (0.5 * (lo + hi)) as f32;
+            }
+        }
+        let mut best = Duration::MAX;
+        for _ in 0..reps.max(1) {
+            let t = Instant::now();
+            self.predictor.predict(&x, rows)?;
+            best = best.min(t.elapsed());
+        }
+        Ok(best)
     }
 
     /// Evaluates the predictor on the given rows; gains must lie within the model's bounds.
@@ -417,15 +713,7 @@ impl Engine {
         let mut x = Vec::with_capacity(rows.len() * d);
         for (i, row) in rows.iter().enumerate() {
             let g = row.gains.to_array();
-            for (k, v) in g.iter().enumerate() {
-                let [lo, hi] = self.bounds.0[k];
-                if !(lo..=hi).contains(v) {
-                    return Err(ServerError::invalid(
-                        format!("rows[{i}].gains.{}", GAIN_NAMES[k]),
-                        format!("{v} is outside the model's bounds [{lo}, {hi}]"),
-                    ));
-                }
-            }
+            check_gain_bounds(&self.bounds, &g, &format!("rows[{i}].gains"))?;
             x.extend(g.map(|v| v as f32));
             x.extend(self.context(&row.query, &format!("rows[{i}]"))?);
         }
@@ -443,6 +731,7 @@ impl Engine {
                 compute: start.elapsed(),
                 forward_passes: self.predictor.passes_for(rows.len()),
                 rows_evaluated: rows.len(),
+                coalesced_requests: 1,
             },
         })
     }
@@ -453,7 +742,7 @@ mod tests {
     use std::path::PathBuf;
 
     use taco_sim::datagen::LOOKAHEAD_POINTS;
-    use taco_tuner::{Observation, Reference, cost};
+    use taco_tuner::cost;
 
     use super::*;
 
@@ -590,6 +879,94 @@ mod tests {
         }
     }
 
+    /// Coalesced requests get exactly the answers they would get alone.
+    #[test]
+    fn coalescing_is_invisible() {
+        let mut e = engine("tiny_full.json", small());
+        let reqs = [
+            request(vec![query("a", 0.0), query("b", 0.3)], Some(1)),
+            request(vec![query("c", 0.1)], Some(2)),
+            request(vec![query("a", 0.0)], Some(1)),
+            OptimizeRequest {
+                budget: BudgetRequest {
+                    uniform_samples: Some(8),
+                    ..BudgetRequest::default()
+                },
+                ..request(vec![query("d", 0.2)], None)
+            },
+        ];
+        let alone: Vec<OptimizeOutcome> = reqs
+            .iter()
+            .map(|r| e.optimize(r.clone()).unwrap())
+            .collect();
+        let prepared = reqs
+            .iter()
+            .map(|r| e.prepare_optimize(r.clone()).unwrap())
+            .collect();
+        let together = e.optimize_batch(prepared);
+        assert_eq!(together.len(), 4);
+        for (a, t) in alone.iter().zip(&together) {
+            let t = t.as_ref().unwrap();
+            assert_eq!(a.choices, t.choices);
+            assert_eq!(a.work.rows_evaluated, t.work.rows_evaluated);
+        }
+        // Same budget → one group of 3; the smaller budget runs apart.
+        let coalesced: Vec<usize> = together
+            .iter()
+            .map(|t| t.as_ref().unwrap().work.coalesced_requests)
+            .collect();
+        assert_eq!(coalesced, [3, 3, 3, 1]);
+        // The first vehicle of requests 0 and 2 (same seed, same query) agree.
+        assert_eq!(alone[0].choices[0], alone[2].choices[0]);
+    }
+
+    fn adapt_request(optimize_gains: bool) -> AdaptRequest {
+        let wps = [[0.0, 0.0, 1.0], [1.0, 0.5, 1.2], [2.0, -0.5, 1.0]];
+        let ms = taco_sim::traj::MinSnap::with_avg_speed(&wps, 1.5).unwrap();
+        AdaptRequest {
+            trajectory: ms.into_polynomial(),
+            obs: Observation {
+                vel_world_m_s: [0.0; 3],
+                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                omega_body_rad_s: [0.0; 3],
+                pos_world_m: Some([0.0, 0.0, 1.0]),
+            },
+            start_time_s: 0.0,
+            gains: Gains::NOMINAL,
+            weights: None,
+            config: AdaptConfig {
+                steps: 5,
+                ..AdaptConfig::default()
+            },
+            optimize_gains,
+            budget: BudgetRequest::default(),
+            seed: Some(3),
+        }
+    }
+
+    #[test]
+    fn adapt_keeps_constraints_and_needs_a_gradient() {
+        let mut e = engine("tiny_full.json", small());
+        assert!(e.info().supports_adaptation);
+        let out = e.adapt(adapt_request(false)).unwrap();
+        assert!(out.adapted.max_constraint_residual < 1e-9);
+        assert!(out.adapted.final_cost <= out.adapted.initial_cost);
+        assert_eq!(out.adapted.cost_per_step.len(), 5);
+        assert_eq!(out.gains.gains, Gains::NOMINAL);
+        let tuned = e.adapt(adapt_request(true)).unwrap();
+        assert_eq!(tuned.adapted, out.adapted, "adaptation is deterministic");
+        assert!(tuned.gains.cost <= out.gains.cost + 1e-9 || tuned.gains.gains != out.gains.gains);
+        let mut bad = adapt_request(false);
+        bad.gains.k_r = 1e6;
+        assert_eq!(invalid_field(e.adapt(bad)), "gains.k_r");
+        let mut nt = engine("tiny_notraj.json", small());
+        assert!(!nt.info().supports_adaptation);
+        assert!(matches!(
+            nt.adapt(adapt_request(false)),
+            Err(ServerError::FailedPrecondition(_))
+        ));
+    }
+
     #[test]
     fn refusals_name_the_field() {
         let mut e = engine(
@@ -599,6 +976,7 @@ mod tests {
                     max_vehicles: 2,
                     max_rows: 3,
                     max_round_rows: 1000,
+                    ..Limits::default()
                 },
                 ..small()
             },

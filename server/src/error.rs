@@ -17,6 +17,12 @@ pub enum ServerError {
     /// The server is shutting down.
     #[error("unavailable: {0}")]
     Unavailable(String),
+    /// The request's deadline passed before the engine got to it.
+    #[error("deadline exceeded: {0}")]
+    DeadlineExceeded(String),
+    /// The loaded model cannot serve this request (e.g. adaptation without a gradient graph).
+    #[error("failed precondition: {0}")]
+    FailedPrecondition(String),
     /// The predictor failed (ONNX Runtime error, non-finite output).
     #[error("{0}")]
     Model(#[from] taco_model::ModelError),
@@ -39,8 +45,41 @@ impl ServerError {
             Self::InvalidArgument { .. } => Code::InvalidArgument,
             Self::Overloaded(_) => Code::ResourceExhausted,
             Self::Unavailable(_) => Code::Unavailable,
+            Self::DeadlineExceeded(_) => Code::DeadlineExceeded,
+            Self::FailedPrecondition(_) => Code::FailedPrecondition,
             Self::Model(_) | Self::Internal(_) => Code::Internal,
         }
+    }
+
+    /// The offending field of an INVALID_ARGUMENT error.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            Self::InvalidArgument { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+}
+
+/// The canonical gRPC name of a code (`INVALID_ARGUMENT`), as in the gRPC spec.
+pub fn code_name(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
     }
 }
 
@@ -91,6 +130,14 @@ mod tests {
                 Code::Unavailable,
             ),
             (ServerError::Internal("bug".into()), Code::Internal),
+            (
+                ServerError::DeadlineExceeded("late".into()),
+                Code::DeadlineExceeded,
+            ),
+            (
+                ServerError::FailedPrecondition("no gradient".into()),
+                Code::FailedPrecondition,
+            ),
             (
                 ServerError::Model(taco_model::ModelError::Output("NaN".into())),
                 Code::Internal,

@@ -9,9 +9,12 @@
 //!   model as a `taco_tuner::BatchPredictor`), validates against the model and the limits,
 //!   runs the search and predictions.
 
+pub mod batcher;
+pub mod bench;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod metrics;
 pub mod predictor;
 pub mod server;
 pub mod service;

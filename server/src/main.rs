@@ -1,6 +1,7 @@
 //! `taco-server`: serves `taco.v1.GainTuner` with the model given by `--model`.
 
 use std::io::{IsTerminal, Write};
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -15,8 +16,10 @@ use tracing_subscriber::EnvFilter;
 /// (filter with RUST_LOG, default `info`). SIGINT / SIGTERM: health NOT_SERVING, stop
 /// accepting, drain in-flight requests, exit 0.
 #[derive(Debug, Parser)]
-#[command(name = "taco-server", version)]
+#[command(name = "taco-server", version, args_conflicts_with_subcommands = true)]
 struct Args {
+    #[command(subcommand)]
+    command: Option<Command>,
     /// Model metadata file (`X.json`, next to its `X.onnx`), relative to the current directory.
     #[arg(long, env = "TACO_MODEL", default_value = "models/full.json")]
     model: PathBuf,
@@ -53,10 +56,240 @@ struct Args {
     /// Seconds in-flight requests may take after SIGINT/SIGTERM.
     #[arg(long, default_value_t = ServeConfig::default().shutdown_grace.as_secs_f64())]
     shutdown_grace_s: f64,
+    /// Pieces of an AdaptTrajectory trajectory.
+    #[arg(long, default_value_t = Limits::default().max_trajectory_pieces)]
+    max_trajectory_pieces: usize,
+    /// Serve Prometheus metrics on http://ADDR/metrics (off when unset).
+    #[arg(long, env = "TACO_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
+    /// TLS certificate chain (PEM); with --tls-key, the server speaks TLS only.
+    #[arg(long, env = "TACO_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, env = "TACO_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// File whose first line is the bearer token GainTuner calls must carry
+    /// (`authorization: Bearer <token>`); health and reflection stay open.
+    #[arg(long, env = "TACO_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// In-process benchmark of the engine: OptimizeGains latency per budget against the FLOP
+    /// floor, the budgets' quality/latency trade-off, AdaptTrajectory per step.
+    Bench {
+        /// Model metadata file.
+        #[arg(long, default_value = "models/full.json")]
+        model: PathBuf,
+        /// ONNX Runtime intra-op threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Latency samples per budget.
+        #[arg(long, default_value_t = 200)]
+        requests: usize,
+        /// Queries for the regret of each budget.
+        #[arg(long, default_value_t = 100)]
+        quality_queries: usize,
+        /// Budgets to compare besides the default, `N,N_r,iterations` separated by `;`.
+        #[arg(
+            long,
+            default_value = "64,64,1;128,128,1;128,128,2;256,256,1;256,256,3;512,512,2;1024,1024,2"
+        )]
+        budgets: String,
+        /// Also write the report as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Asks a running server's grpc.health.v1 service; exits 0 iff it is SERVING (for
+    /// container health checks).
+    Health {
+        /// The server's address.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        addr: String,
+        /// Service to ask about ("" = the whole server).
+        #[arg(long, default_value = "")]
+        service: String,
+        /// CA certificate (PEM) to verify a TLS server with; plaintext when unset.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 3.0)]
+        timeout_s: f64,
+    },
+}
+
+fn parse_budgets(s: &str) -> Result<Vec<Budget>, String> {
+    s.split(';')
+        .filter(|p| !p.trim().is_empty())
+        .map(|p| {
+            let v: Vec<usize> = p
+                .split(',')
+                .map(|x| x.trim().parse::<usize>())
+                .collect::<Result<_, _>>()
+                .map_err(|e| format!("--budgets `{p}`: {e}"))?;
+            match v[..] {
+                [n, nr, it] if n > 0 => Ok(Budget {
+                    uniform_samples: n,
+                    perturbations: nr,
+                    iterations: it,
+                    perturbation_std: Budget::default().perturbation_std,
+                }),
+                _ => Err(format!(
+                    "--budgets `{p}`: expected N,N_r,iterations with N >= 1"
+                )),
+            }
+        })
+        .collect()
+}
+
+fn bench(
+    model: &std::path::Path,
+    threads: usize,
+    requests: usize,
+    quality_queries: usize,
+    budgets: &str,
+    json: Option<&std::path::Path>,
+) -> ExitCode {
+    let budgets = match parse_budgets(budgets) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("taco-server bench: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let mut engine = match Engine::load(model, threads, EngineConfig::default()) {
+        Ok(e) => e,
+        Err(e) => {
+            eprintln!("taco-server bench: cannot load {}: {e}", model.display());
+            return ExitCode::from(2);
+        }
+    };
+    let started = std::time::Instant::now();
+    let report = taco_server::bench::run(
+        &mut engine,
+        &model.display().to_string(),
+        threads,
+        requests.max(1),
+        quality_queries.max(1),
+        &budgets,
+        &mut |what| eprintln!("[{:6.1} s] {what}", started.elapsed().as_secs_f64()),
+    );
+    match report {
+        Ok(r) => {
+            print!("{}", taco_server::bench::markdown(&r));
+            if let Some(path) = json {
+                let text = serde_json::to_string_pretty(&r).expect("serialisable report");
+                if let Err(e) = std::fs::write(path, text + "\n") {
+                    eprintln!("taco-server bench: writing {}: {e}", path.display());
+                    return ExitCode::FAILURE;
+                }
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("taco-server bench: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn read_file(path: &std::path::Path, what: &str) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("cannot read the {what} {}: {e}", path.display()))
+}
+
+/// `taco-server health`: 0 iff SERVING.
+fn health_check(
+    addr: &str,
+    service: &str,
+    tls_ca: Option<&std::path::Path>,
+    timeout_s: f64,
+) -> ExitCode {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let runtime = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("taco-server health: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let timeout = Duration::from_secs_f64(timeout_s.clamp(0.01, 3600.0));
+    let result = runtime.block_on(async {
+        let scheme = if tls_ca.is_some() { "https" } else { "http" };
+        let mut endpoint = tonic::transport::Endpoint::from_shared(format!("{scheme}://{addr}"))
+            .map_err(|e| format!("bad address {addr}: {e}"))?
+            .connect_timeout(timeout)
+            .timeout(timeout);
+        if let Some(ca) = tls_ca {
+            let pem = read_file(ca, "CA certificate")?;
+            endpoint = endpoint
+                .tls_config(
+                    tonic::transport::ClientTlsConfig::new()
+                        .ca_certificate(tonic::transport::Certificate::from_pem(pem)),
+                )
+                .map_err(|e| format!("TLS: {e}"))?;
+        }
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|e| format!("cannot connect to {addr}: {e}"))?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest {
+                service: service.to_string(),
+            })
+            .await
+            .map_err(|s| format!("health check failed: {s}"))?;
+        Ok::<_, String>(reply.into_inner().status())
+    });
+    match result {
+        Ok(ServingStatus::Serving) => {
+            println!("SERVING");
+            ExitCode::SUCCESS
+        }
+        Ok(status) => {
+            println!("{}", status.as_str_name());
+            ExitCode::FAILURE
+        }
+        Err(e) => {
+            eprintln!("taco-server health: {e}");
+            ExitCode::FAILURE
+        }
+    }
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Some(Command::Health {
+        addr,
+        service,
+        tls_ca,
+        timeout_s,
+    }) = &args.command
+    {
+        return health_check(addr, service, tls_ca.as_deref(), *timeout_s);
+    }
+    if let Some(Command::Bench {
+        model,
+        threads,
+        requests,
+        quality_queries,
+        budgets,
+        json,
+    }) = &args.command
+    {
+        return bench(
+            model,
+            *threads,
+            *requests,
+            *quality_queries,
+            budgets,
+            json.as_deref(),
+        );
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
@@ -73,6 +306,7 @@ fn main() -> ExitCode {
             max_vehicles: args.max_vehicles,
             max_rows: args.max_rows,
             max_round_rows: args.max_round_rows,
+            max_trajectory_pieces: args.max_trajectory_pieces,
         },
         default_budget: Budget {
             uniform_samples: args.uniform_samples,
@@ -97,9 +331,42 @@ fn main() -> ExitCode {
         version = %engine.info().version,
         "model loaded"
     );
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(c), Some(k)) => match (read_file(c, "TLS certificate"), read_file(k, "TLS key")) {
+            (Ok(cert_chain), Ok(key)) => Some(taco_server::server::TlsPem { cert_chain, key }),
+            (Err(e), _) | (_, Err(e)) => {
+                eprintln!("taco-server: {e}");
+                return ExitCode::from(2);
+            }
+        },
+        _ => None,
+    };
+    let auth_token = match &args.auth_token_file {
+        None => None,
+        Some(path) => match read_file(path, "auth token file") {
+            Ok(bytes) => {
+                let text = String::from_utf8_lossy(&bytes);
+                let token = text.lines().next().unwrap_or("").trim().to_string();
+                if token.is_empty() {
+                    eprintln!(
+                        "taco-server: the auth token file {} is empty",
+                        path.display()
+                    );
+                    return ExitCode::from(2);
+                }
+                Some(token)
+            }
+            Err(e) => {
+                eprintln!("taco-server: {e}");
+                return ExitCode::from(2);
+            }
+        },
+    };
     let serve_config = ServeConfig {
         max_pending: args.max_pending,
         shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
+        tls,
+        auth_token,
     };
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -111,7 +378,7 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(run(&args.listen, engine, serve_config)) {
+    match runtime.block_on(run(&args.listen, args.metrics_listen, engine, serve_config)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("taco-server: {e}");
@@ -120,10 +387,22 @@ fn main() -> ExitCode {
     }
 }
 
-async fn run(listen: &str, engine: Engine, config: ServeConfig) -> Result<(), String> {
+async fn run(
+    listen: &str,
+    metrics_listen: Option<SocketAddr>,
+    engine: Engine,
+    config: ServeConfig,
+) -> Result<(), String> {
     // Install the signal handlers before announcing the address: a SIGINT/SIGTERM that
     // arrives right after `listening on` must drain, not kill the process.
     let shutdown = shutdown_signal()?;
+    if let Some(addr) = metrics_listen {
+        taco_server::metrics::install(addr)
+            .map_err(|e| format!("cannot serve metrics on {addr}: {e}"))?;
+        tracing::info!(%addr, "Prometheus metrics on http://{addr}/metrics");
+    }
+    let tls = config.tls.is_some();
+    let auth = config.auth_token.is_some();
     let listener = tokio::net::TcpListener::bind(listen)
         .await
         .map_err(|e| format!("cannot listen on {listen}: {e}"))?;
@@ -136,7 +415,7 @@ async fn run(listen: &str, engine: Engine, config: ServeConfig) -> Result<(), St
             .and_then(|()| out.flush())
             .map_err(|e| format!("writing to stdout: {e}"))?;
     }
-    tracing::info!(%addr, "serving taco.v1.GainTuner, grpc.health.v1.Health, reflection");
+    tracing::info!(%addr, tls, auth, "serving taco.v1.GainTuner, grpc.health.v1.Health, reflection");
     taco_server::serve(engine, config, listener, shutdown)
         .await
         .map_err(|e| e.to_string())

@@ -1,6 +1,7 @@
 //! Adapter: the ONNX predictor of `taco-model` as the tuner's [`BatchPredictor`].
 
 use taco_model::{InputError, ModelError, ModelKind, ModelMetadata, Predictor};
+use taco_tuner::adapt::CostGradient;
 use taco_tuner::{BatchPredictor, ContextKind, GainBounds, NUM_MEASURES};
 
 /// A loaded [`Predictor`] that accepts batches of any size (split into `max_batch` chunks).
@@ -73,5 +74,31 @@ impl BatchPredictor for ModelPredictor {
             out.extend(self.inner.predict(chunk, chunk.len() / d)?);
         }
         Ok(out)
+    }
+}
+
+/// Adapter: the model's gradient graph as the adaptation's [`CostGradient`].
+#[derive(Debug)]
+pub struct GradModel {
+    inner: taco_model::CostGradient,
+}
+
+impl GradModel {
+    pub fn new(inner: taco_model::CostGradient) -> Self {
+        Self { inner }
+    }
+}
+
+impl CostGradient for GradModel {
+    type Error = ModelError;
+
+    fn cost_grad(
+        &mut self,
+        x: &[f32],
+        w: &[f32],
+        rows: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
+        let taco_model::CostGrad { cost, dcost_dx, .. } = self.inner.cost_grad(x, w, rows)?;
+        Ok((cost, dcost_dx))
     }
 }

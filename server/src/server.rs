@@ -1,7 +1,14 @@
 //! Serving: the gRPC router (GainTuner, grpc.health.v1, reflection v1) and graceful shutdown.
 
 use std::future::Future;
+use std::sync::Arc;
 use std::time::Duration;
+
+use subtle::ConstantTimeEq;
+use tonic::Status;
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, ServerTlsConfig};
 
 use taco_proto::pb;
 use taco_proto::pb::gain_tuner_server::GainTunerServer;
@@ -13,14 +20,32 @@ use tonic_health::ServingStatus;
 use crate::engine::Engine;
 use crate::service::TunerService;
 
+/// PEM contents of the server's certificate chain and private key.
+#[derive(Clone, PartialEq, Eq)]
+pub struct TlsPem {
+    pub cert_chain: Vec<u8>,
+    pub key: Vec<u8>,
+}
+
+impl std::fmt::Debug for TlsPem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlsPem").finish_non_exhaustive()
+    }
+}
+
 /// Settings of the transport around the engine.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ServeConfig {
     /// Requests queued or running at once (more: RESOURCE_EXHAUSTED).
     pub max_pending: usize,
     /// After the shutdown signal, how long in-flight requests may take before the server
     /// stops anyway.
     pub shutdown_grace: Duration,
+    /// Serve TLS instead of plaintext.
+    pub tls: Option<TlsPem>,
+    /// Require `authorization: Bearer <token>` on GainTuner calls (health and reflection stay
+    /// open for probes and tooling).
+    pub auth_token: Option<String>,
 }
 
 impl Default for ServeConfig {
@@ -28,6 +53,37 @@ impl Default for ServeConfig {
         Self {
             max_pending: 64,
             shutdown_grace: Duration::from_secs(10),
+            tls: None,
+            auth_token: None,
+        }
+    }
+}
+
+/// The bearer-token check on GainTuner calls; compares in constant time.
+#[derive(Clone)]
+pub struct BearerAuth {
+    expected: Option<Arc<[u8]>>,
+}
+
+impl BearerAuth {
+    pub fn new(token: Option<&str>) -> Self {
+        Self {
+            expected: token.map(|t| Arc::from(format!("Bearer {t}").into_bytes())),
+        }
+    }
+}
+
+impl Interceptor for BearerAuth {
+    fn call(&mut self, req: tonic::Request<()>) -> Result<tonic::Request<()>, Status> {
+        let Some(expected) = &self.expected else {
+            return Ok(req);
+        };
+        match req.metadata().get("authorization") {
+            Some(v) if bool::from(v.as_bytes().ct_eq(expected)) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("invalid bearer token")),
+            None => Err(Status::unauthenticated(
+                "missing `authorization: Bearer <token>` metadata",
+            )),
         }
     }
 }
@@ -38,6 +94,10 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("cannot start the engine thread: {0}")]
+    Engine(std::io::Error),
+    #[error("TLS: {0}")]
+    Tls(tonic::transport::Error),
 }
 
 /// Largest accepted request message (tonic's default is 4 MiB, about 6 000 PredictPerformance
@@ -60,7 +120,8 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let tuner = TunerService::new(engine, config.max_pending.max(1));
+    let tuner = TunerService::new(engine, config.max_pending.max(1)).map_err(ServeError::Engine)?;
+    let auth = BearerAuth::new(config.auth_token.as_deref());
     let flag = tuner.shutdown_flag();
     health.set_serving::<GainTunerServer<TunerService>>().await;
     health.set_service_status("", ServingStatus::Serving).await;
@@ -78,10 +139,20 @@ pub async fn serve(
             .await;
         let _ = draining_tx.send(());
     };
-    let server = Server::builder()
+    let mut builder = Server::builder();
+    if let Some(TlsPem { cert_chain, key }) = &config.tls {
+        builder = builder
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert_chain, key)))
+            .map_err(ServeError::Tls)?;
+    }
+    let tuner = InterceptedService::new(
+        GainTunerServer::new(tuner).max_decoding_message_size(MAX_REQUEST_BYTES),
+        auth,
+    );
+    let server = builder
         .add_service(health_svc)
         .add_service(reflection)
-        .add_service(GainTunerServer::new(tuner).max_decoding_message_size(MAX_REQUEST_BYTES))
+        .add_service(tuner)
         .serve_with_incoming_shutdown(TcpIncoming::from(listener), signal);
     let grace = async move {
         if draining_rx.await.is_err() {

@@ -8,6 +8,15 @@ pub const INPUT_NAME: &str = "x";
 /// Name of the ONNX output tensor.
 pub const OUTPUT_NAME: &str = "c";
 
+/// Gradient graph (`grad_onnx`): name of the cost-weight input, f32 `[batch, 8]` (the other
+/// input is [`INPUT_NAME`], f32 `[batch, D]`).
+pub const GRAD_WEIGHTS_NAME: &str = "w";
+/// Gradient graph: name of the cost output J = Σ w·c, f32 `[batch]` (the measures are output
+/// as [`OUTPUT_NAME`], f32 `[batch, 8]`).
+pub const GRAD_COST_NAME: &str = "cost";
+/// Gradient graph: name of the gradient output ∂J/∂x, f32 `[batch, D]`.
+pub const GRAD_DX_NAME: &str = "dcost_dx";
+
 /// Number of controller gains g.
 pub const NUM_GAINS: usize = 8;
 /// Observation o = [v (3, world, m/s), q (4, x y z w, world_from_body), ω (3, body, rad/s)].

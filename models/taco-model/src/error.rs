@@ -33,6 +33,8 @@ pub enum MetadataError {
     CostWeights { detail: String },
     #[error("field `onnx`: {detail}")]
     OnnxPath { detail: String },
+    #[error("field `grad_onnx`: {detail}")]
+    GradOnnxPath { detail: String },
 }
 
 impl MetadataError {
@@ -48,11 +50,13 @@ impl MetadataError {
             Self::GainBounds { .. } => "gain_bounds",
             Self::CostWeights { .. } => "default_cost_weights",
             Self::OnnxPath { .. } => "onnx",
+            Self::GradOnnxPath { .. } => "grad_onnx",
         }
     }
 }
 
-/// A problem with the input handed to [`Predictor::predict`](crate::Predictor::predict).
+/// A problem with the input handed to [`Predictor::predict`](crate::Predictor::predict) or
+/// [`CostGradient::cost_grad`](crate::CostGradient::cost_grad).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum InputError {
     #[error(
@@ -77,6 +81,21 @@ pub enum InputError {
     WrongKind {
         expected: ModelKind,
         found: ModelKind,
+    },
+    /// The cost weights `w` of [`CostGradient::cost_grad`](crate::CostGradient::cost_grad)
+    /// (row-major, rows × 8) have the wrong length.
+    #[error("cost-weight length {found} does not match rows × 8 = {rows} × 8 = {expected}")]
+    WeightsLength {
+        rows: usize,
+        expected: usize,
+        found: usize,
+    },
+    #[error("cost weight row {row}, column {column} (`{measure}`) is not finite: {value}")]
+    NonFiniteWeight {
+        row: usize,
+        column: usize,
+        measure: &'static str,
+        value: f32,
     },
 }
 
@@ -128,6 +147,12 @@ pub enum ModelError {
     },
     #[error("invalid predictor input: {0}")]
     Input(#[from] InputError),
+    /// Cost gradients were asked of a model whose metadata names no gradient graph.
+    #[error(
+        "model metadata {path} has no `grad_onnx` field: this model ships no gradient graph \
+         (export one with `python -m models.train.grad <name>.json`)"
+    )]
+    NoGradient { path: PathBuf },
     #[error("invalid predictor config: {0}")]
     Config(String),
     /// The model produced an output of the wrong shape or a non-finite value.

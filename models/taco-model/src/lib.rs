@@ -9,6 +9,9 @@
 //! `libonnxruntime.so.1.32.0` from the PyPI `onnxruntime==1.32.0` wheel, or pass
 //! [`PredictorConfig::dylib_path`]. A missing library is an error, not a panic.
 //!
+//! A model may also ship a gradient graph (metadata field `grad_onnx`): [`CostGradient`]
+//! returns c, J = wᵀc and ∂J/∂x per row (see [`gradient`]).
+//!
 //! ```no_run
 //! use taco_model::{Context, Predictor, cost};
 //!
@@ -40,6 +43,7 @@ pub use ndarray;
 pub mod contract;
 pub mod cost;
 pub mod error;
+pub mod gradient;
 pub mod input;
 pub mod metadata;
 pub mod predictor;
@@ -51,6 +55,7 @@ pub use contract::{
 };
 pub use cost::{cost, costs};
 pub use error::{InputError, MetadataError, ModelError, Result};
+pub use gradient::{CostGrad, CostGradient};
 pub use input::{Context, Gains, InputBatch, Lookahead, Obs, full_row, notraj_row};
 pub use metadata::{ModelKind, ModelMetadata};
 pub use predictor::{Predictor, PredictorConfig};

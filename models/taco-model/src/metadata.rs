@@ -60,6 +60,10 @@ pub struct ModelMetadata {
     pub name: String,
     /// The ONNX file, relative to the metadata file.
     pub onnx: String,
+    /// Optional gradient graph (x, w) → (c, cost, dcost_dx), relative to the metadata file;
+    /// see [`CostGradient`](crate::CostGradient).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_onnx: Option<String>,
     pub input_name: String,
     pub output_name: String,
     pub input_dim: usize,
@@ -161,6 +165,15 @@ impl ModelMetadata {
         let kind = self.kind()?;
         if self.onnx.trim().is_empty() {
             return Err(MetadataError::OnnxPath {
+                detail: "empty path".into(),
+            });
+        }
+        if self
+            .grad_onnx
+            .as_deref()
+            .is_some_and(|g| g.trim().is_empty())
+        {
+            return Err(MetadataError::GradOnnxPath {
                 detail: "empty path".into(),
             });
         }
@@ -281,5 +294,11 @@ impl ModelMetadata {
     pub fn onnx_path(&self, json_path: &Path) -> PathBuf {
         let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
         dir.join(&self.onnx)
+    }
+
+    /// The gradient graph (`grad_onnx`), if any, resolved like [`onnx_path`](Self::onnx_path).
+    pub fn grad_onnx_path(&self, json_path: &Path) -> Option<PathBuf> {
+        let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
+        self.grad_onnx.as_ref().map(|g| dir.join(g))
     }
 }

@@ -8,6 +8,7 @@ use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 
 use crate::contract::NUM_OUTPUTS;
 use crate::error::{InputError, ModelError, Result};
+use crate::gradient::CostGradient;
 use crate::input::{Context, Gains, InputBatch};
 use crate::metadata::{ModelKind, ModelMetadata};
 
@@ -63,12 +64,43 @@ impl std::fmt::Debug for Predictor {
     }
 }
 
-fn describe(outlets: &[Outlet]) -> String {
+pub(crate) fn describe(outlets: &[Outlet]) -> String {
     let items: Vec<String> = outlets
         .iter()
         .map(|o| format!("{:?}: {}", o.name(), o.dtype()))
         .collect();
     format!("[{}]", items.join(", "))
+}
+
+/// Checks `rows` input rows `x` (row-major, layout of `kind`): batch limit, length, finiteness.
+pub(crate) fn check_rows(
+    kind: ModelKind,
+    max_batch: usize,
+    x: &[f32],
+    rows: usize,
+) -> Result<(), InputError> {
+    let d = kind.input_dim();
+    if rows > max_batch {
+        return Err(InputError::TooManyRows { rows, max_batch });
+    }
+    let expected = rows.saturating_mul(d);
+    if x.len() != expected {
+        return Err(InputError::Length {
+            rows,
+            input_dim: d,
+            expected,
+            found: x.len(),
+        });
+    }
+    if let Some(i) = x.iter().position(|v| !v.is_finite()) {
+        return Err(InputError::NonFinite {
+            row: i / d,
+            column: i % d,
+            feature: kind.input_layout()[i % d],
+            value: x[i],
+        });
+    }
+    Ok(())
 }
 
 /// Checks that a session has exactly one f32 tensor `name` of shape [dynamic batch, width].
@@ -197,7 +229,7 @@ impl Predictor {
         })
     }
 
-    fn session(
+    pub(crate) fn session(
         env: &ort::environment::Environment,
         config: &PredictorConfig,
         onnx_path: &Path,
@@ -254,31 +286,24 @@ impl Predictor {
 
     /// Checks `x` (row-major, `rows` × D) without running the model.
     pub fn check_input(&self, x: &[f32], rows: usize) -> Result<(), InputError> {
-        let d = self.input_dim();
-        if rows > self.config.max_batch {
-            return Err(InputError::TooManyRows {
-                rows,
-                max_batch: self.config.max_batch,
-            });
-        }
-        let expected = rows.saturating_mul(d);
-        if x.len() != expected {
-            return Err(InputError::Length {
-                rows,
-                input_dim: d,
-                expected,
-                found: x.len(),
-            });
-        }
-        if let Some(i) = x.iter().position(|v| !v.is_finite()) {
-            return Err(InputError::NonFinite {
-                row: i / d,
-                column: i % d,
-                feature: self.kind.input_layout()[i % d],
-                value: x[i],
-            });
-        }
-        Ok(())
+        check_rows(self.kind, self.config.max_batch, x, rows)
+    }
+
+    /// Whether the metadata names a gradient graph (`grad_onnx`), i.e. whether
+    /// [`cost_gradient`](Self::cost_gradient) can succeed.
+    pub fn has_gradient(&self) -> bool {
+        self.metadata.grad_onnx.is_some()
+    }
+
+    /// Loads this model's gradient graph (metadata field `grad_onnx`) as a [`CostGradient`]
+    /// with the same metadata and config. [`ModelError::NoGradient`] if the metadata names
+    /// none.
+    pub fn cost_gradient(&self) -> Result<CostGradient> {
+        CostGradient::from_metadata(
+            self.metadata.clone(),
+            self.json_path.clone(),
+            self.config.clone(),
+        )
     }
 
     /// Predicts c for `rows` input rows (row-major `x`, length rows × D, layout

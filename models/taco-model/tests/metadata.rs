@@ -228,6 +228,33 @@ fn missing_field_is_named() {
     assert_field(&e, "onnx");
 }
 
+#[test]
+fn optional_grad_onnx() {
+    // tiny_full names its gradient graph; the path resolves next to the metadata file.
+    let m = ModelMetadata::from_file(common::fixture("tiny_full.json")).unwrap();
+    assert_eq!(m.grad_onnx.as_deref(), Some("tiny_full_grad.onnx"));
+    assert!(!m.extra.contains_key("grad_onnx"));
+    assert_eq!(
+        m.grad_onnx_path(&common::fixture("tiny_full.json")),
+        Some(common::fixture("tiny_full_grad.onnx"))
+    );
+    // Absent: fine (None), and it stays absent when serialised again.
+    let m = ModelMetadata::from_file(common::fixture("tiny_notraj.json")).unwrap();
+    assert_eq!(m.grad_onnx, None);
+    assert_eq!(m.grad_onnx_path(Path::new("x/tiny_notraj.json")), None);
+    assert!(serde_json::to_value(&m).unwrap().get("grad_onnx").is_none());
+    // Empty or of the wrong type: refused, naming the field.
+    let e = refusal(|v| v["grad_onnx"] = json!(" "));
+    assert_field(&e, "grad_onnx");
+    let mut v = base("full");
+    v["grad_onnx"] = json!(3);
+    let e = parse(&v).unwrap_err();
+    assert!(
+        matches!(&e, ModelError::Json { field, .. } if field == "grad_onnx"),
+        "{e}"
+    );
+}
+
 fn tmp_json(name: &str, v: &Value) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("taco-model-metadata");
     std::fs::create_dir_all(&dir).unwrap();

@@ -5,10 +5,12 @@
 //! a candidate is the predicted J = wᵀ F̂(g, o, τ̄). All candidates of all vehicles of a call are
 //! evaluated in one batched forward pass per iteration.
 //!
-//! Synchronous, I/O-free and deterministic: vehicle `i` of a call draws from the RNG stream
-//! (seed, i) only, so its result does not depend on the other vehicles in the batch (the
-//! server coalesces concurrent requests into shared forward passes).
+//! Synchronous, I/O-free and deterministic: every query carries its own RNG stream
+//! ([`RngStream`]: seed, stream), so its result does not depend on the other queries it is
+//! batched with (the server coalesces concurrent requests into shared forward passes; a
+//! request's vehicle `i` uses the stream (request seed, i)).
 
+pub mod adapt;
 pub mod query;
 
 pub use query::{ContextKind, Observation, QueryError, Reference, VehicleQuery};
@@ -85,7 +87,7 @@ impl GainBounds {
     }
 }
 
-/// Search budget and seed.
+/// Search budget.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SearchConfig {
     /// N: uniform samples in the first round and in every iteration.
@@ -96,7 +98,6 @@ pub struct SearchConfig {
     pub iterations: usize,
     /// Perturbation standard deviation as a fraction of each gain's bound width.
     pub perturbation_std: f64,
-    pub seed: u64,
 }
 
 impl Default for SearchConfig {
@@ -106,7 +107,6 @@ impl Default for SearchConfig {
             perturbations: 256,
             iterations: 2,
             perturbation_std: 0.05,
-            seed: 0,
         }
     }
 }
@@ -151,12 +151,32 @@ impl SearchConfig {
     }
 }
 
+/// The random numbers of one query: ChaCha8 seeded with `seed`, on stream `stream`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct RngStream {
+    pub seed: u64,
+    pub stream: u64,
+}
+
+impl RngStream {
+    pub fn new(seed: u64, stream: u64) -> Self {
+        Self { seed, stream }
+    }
+
+    fn rng(self) -> ChaCha8Rng {
+        let mut r = ChaCha8Rng::seed_from_u64(self.seed);
+        r.set_stream(self.stream);
+        r
+    }
+}
+
 /// One vehicle's question as the search sees it: the model input after the gains (o and τ̄,
-/// or o and e_p; see [`VehicleQuery::context`]) and its cost weights w.
+/// or o and e_p; see [`VehicleQuery::context`]), its cost weights w and its random stream.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Query {
     pub context: Vec<f32>,
     pub weights: [f64; NUM_MEASURES],
+    pub rng: RngStream,
 }
 
 /// The search's answer for one vehicle.
@@ -214,13 +234,7 @@ pub fn search<P: BatchPredictor>(
     if queries.is_empty() {
         return Ok((Vec::new(), stats));
     }
-    let mut rngs: Vec<ChaCha8Rng> = (0..queries.len())
-        .map(|i| {
-            let mut r = ChaCha8Rng::seed_from_u64(cfg.seed);
-            r.set_stream(i as u64);
-            r
-        })
-        .collect();
+    let mut rngs: Vec<ChaCha8Rng> = queries.iter().map(|q| q.rng.rng()).collect();
     let mut best: Vec<Option<Choice>> = vec![None; queries.len()];
     let mut cands: Vec<[f64; NUM_GAINS]> = Vec::new();
     let mut x: Vec<f32> = Vec::new();
@@ -362,6 +376,7 @@ mod tests {
         Query {
             context: vec![offset, 0.0, 0.0],
             weights: w,
+            rng: RngStream::new(42, 0),
         }
     }
 
@@ -399,35 +414,32 @@ mod tests {
 
     #[test]
     fn deterministic_and_independent_of_the_batch() {
-        let cfg = SearchConfig {
-            seed: 42,
-            ..Default::default()
+        let cfg = SearchConfig::default();
+        let on = |seed, stream| Query {
+            rng: RngStream::new(seed, stream),
+            ..query(0.5)
         };
-        let alone = search(&mut bowl(), &bounds(), &[query(0.5)], &cfg)
+        let alone = search(&mut bowl(), &bounds(), &[on(42, 1)], &cfg)
             .unwrap()
             .0;
+        // The same query at another position of a bigger batch, next to other streams.
         let batch = search(
             &mut bowl(),
             &bounds(),
-            &[query(0.5), query(0.0), query(2.0)],
+            &[query(0.0), on(42, 1), query(2.0)],
             &cfg,
         )
         .unwrap()
         .0;
-        assert_eq!(alone[0], batch[0]);
-        let again = search(&mut bowl(), &bounds(), &[query(0.5)], &cfg)
+        assert_eq!(alone[0], batch[1]);
+        let again = search(&mut bowl(), &bounds(), &[on(42, 1)], &cfg)
             .unwrap()
             .0;
         assert_eq!(alone, again);
-        let other = search(
-            &mut bowl(),
-            &bounds(),
-            &[query(0.5)],
-            &SearchConfig { seed: 43, ..cfg },
-        )
-        .unwrap()
-        .0;
-        assert_ne!(alone[0].gains, other[0].gains);
+        for other in [on(43, 1), on(42, 2)] {
+            let other = search(&mut bowl(), &bounds(), &[other], &cfg).unwrap().0;
+            assert_ne!(alone[0].gains, other[0].gains);
+        }
     }
 
     #[test]

@@ -469,37 +469,109 @@ impl MinSnap {
     /// [`Trajectory::eval`] (hold outside [0, T]: the end position, zero derivatives; interior
     /// knots use the later segment). ∂τ/∂z = Φ N. `derivative` must be ≤ 7.
     pub fn sample_matrix(&self, times_s: &[f64], derivative: usize) -> DMatrix<f64> {
-        assert!(derivative < NUM_COEFFS, "derivative order {derivative} > 7");
-        let m = self.num_segments();
-        let total = self.poly.total_duration_s();
-        let mut phi = DMatrix::zeros(times_s.len(), self.num_coeffs());
-        for (row, &t) in times_s.iter().enumerate() {
-            let (seg, s) = if t.is_nan() || t < 0.0 {
-                if derivative > 0 {
-                    continue;
-                }
-                (0, 0.0)
-            } else if t > total {
-                if derivative > 0 {
-                    continue;
-                }
-                (m - 1, 1.0)
-            } else {
-                let seg = self.poly.segment_index(t);
-                (
-                    seg,
-                    (t - self.poly.knot_times_s()[seg]) / self.durations_s[seg],
-                )
-            };
-            let scale = self.durations_s[seg].powi(-(derivative as i32));
-            let mut s_pow = 1.0;
-            for j in derivative..NUM_COEFFS {
-                phi[(row, NUM_COEFFS * seg + j)] = scale * FALLING[derivative][j] * s_pow;
-                s_pow *= s;
-            }
-        }
-        phi
+        sample_matrix_on(&self.poly, times_s, derivative)
     }
+}
+
+/// [`MinSnap::sample_matrix`] for any piecewise polynomial's segment durations (its
+/// coefficients are not used): Φ maps the segment-normalised coefficients of one axis to the
+/// `derivative`-th derivative at `times_s`.
+pub fn sample_matrix_on(
+    poly: &PiecewisePolynomial,
+    times_s: &[f64],
+    derivative: usize,
+) -> DMatrix<f64> {
+    assert!(derivative < NUM_COEFFS, "derivative order {derivative} > 7");
+    let durations_s = poly.durations_s();
+    let m = poly.num_segments();
+    let total = poly.total_duration_s();
+    let mut phi = DMatrix::zeros(times_s.len(), NUM_COEFFS * m);
+    for (row, &t) in times_s.iter().enumerate() {
+        let (seg, s) = if t.is_nan() || t < 0.0 {
+            if derivative > 0 {
+                continue;
+            }
+            (0, 0.0)
+        } else if t > total {
+            if derivative > 0 {
+                continue;
+            }
+            (m - 1, 1.0)
+        } else {
+            let seg = poly.segment_index(t);
+            (seg, (t - poly.knot_times_s()[seg]) / durations_s[seg])
+        };
+        let scale = durations_s[seg].powi(-(derivative as i32));
+        let mut s_pow = 1.0;
+        for j in derivative..NUM_COEFFS {
+            phi[(row, NUM_COEFFS * seg + j)] = scale * FALLING[derivative][j] * s_pow;
+            s_pow *= s;
+        }
+    }
+    phi
+}
+
+/// An orthonormal basis N (n × (n − r)) of ker A for a full-row-rank A (r × n, r < n): the
+/// trailing columns of the full Householder QR of Aᵀ. (nalgebra's SVD is not used: it can
+/// return inaccurate factors, dimforge/nalgebra#1172.)
+pub fn null_space_basis(a: &DMatrix<f64>) -> Result<DMatrix<f64>, MinSnapError> {
+    let (r, n) = a.shape();
+    if r >= n {
+        return Err(MinSnapError::RankDeficient);
+    }
+    let qr = a.transpose().qr();
+    let r_factor = qr.r();
+    let diag_max = r_factor.diagonal().amax();
+    if !(diag_max > 0.0
+        && r_factor
+            .diagonal()
+            .iter()
+            .all(|d| d.abs() > 1e-12 * diag_max))
+    {
+        return Err(MinSnapError::RankDeficient);
+    }
+    let mut q_full_t = DMatrix::identity(n, n);
+    qr.q_tr_mul(&mut q_full_t);
+    Ok(q_full_t.transpose().columns(r, n - r).into_owned())
+}
+
+/// Segment-normalised coefficients ĉ (8m per axis x, y, z) of a piecewise polynomial:
+/// ĉ_{8i+j} = c_{8i+j} Δt_i^j (the inverse of the physical scaling in the module docs).
+pub fn normalised_coefficients(poly: &PiecewisePolynomial) -> [DVector<f64>; 3] {
+    std::array::from_fn(|axis| {
+        DVector::from_iterator(
+            NUM_COEFFS * poly.num_segments(),
+            poly.coeffs()
+                .iter()
+                .zip(poly.durations_s())
+                .flat_map(|(seg, &dt)| {
+                    (0..NUM_COEFFS).map(move |j| seg[axis][j] * dt.powi(j as i32))
+                }),
+        )
+    })
+}
+
+/// A polynomial on `durations_s` with normalised coefficients `coeffs` for x, y, z and the
+/// yaw polynomials `yaw` (physical, per segment) — the inverse of [`normalised_coefficients`].
+pub fn piecewise_from_normalised(
+    durations_s: &[f64],
+    coeffs: &[DVector<f64>; 3],
+    yaw: &[[f64; NUM_COEFFS]],
+) -> Result<PiecewisePolynomial, MinSnapError> {
+    let p = normalised_to_piecewise(durations_s, coeffs)?;
+    if yaw.len() != durations_s.len() {
+        return Err(MinSnapError::LengthMismatch {
+            what: "yaw polynomials",
+            expected: durations_s.len(),
+            found: yaw.len(),
+        });
+    }
+    let mut segs = p.coeffs().to_vec();
+    for (seg, y) in segs.iter_mut().zip(yaw) {
+        seg[3] = *y;
+    }
+    PiecewisePolynomial::new(durations_s.to_vec(), segs)
+        .map_err(|_| MinSnapError::NonFiniteCoefficients { axis: 3 })
 }
 
 /// ĉ (normalised) → physical coefficients c_ij = ĉ_ij Δt_i^{−j}, yaw ≡ 0.
@@ -770,6 +842,51 @@ pub(crate) mod tests {
             ms.polynomial_at(&z),
             Err(MinSnapError::LengthMismatch { .. })
         ));
+    }
+
+    #[test]
+    fn free_functions_match_the_solved_problem() {
+        let wps = [
+            [0.0, 0.0, 1.0],
+            [1.0, 0.5, 1.2],
+            [2.0, -0.5, 1.0],
+            [3.0, 0.0, 1.5],
+        ];
+        let ms = MinSnap::with_avg_speed(&wps, 1.5).unwrap();
+        let poly = ms.polynomial();
+        // Normalised coefficients round-trip and equal the solver's ĉ*.
+        let c = normalised_coefficients(poly);
+        for a in 0..3 {
+            assert!((&c[a] - ms.coefficients(a)).amax() < 1e-12 * ms.coefficients(a).amax());
+        }
+        let yaw: Vec<[f64; NUM_COEFFS]> = poly.coeffs().iter().map(|s| s[3]).collect();
+        let back = piecewise_from_normalised(poly.durations_s(), &c, &yaw).unwrap();
+        for t in [0.0, 0.3, 1.1, ms.knot_times_s()[2], 2.9] {
+            let (p, q) = (poly.eval(t), back.eval(t));
+            for a in 0..3 {
+                assert!((p.pos_world_m[a] - q.pos_world_m[a]).abs() < 1e-12);
+            }
+        }
+        // The basis spans the same space as the solver's N and is orthonormal.
+        let n = null_space_basis(ms.constraint_matrix()).unwrap();
+        assert_eq!(n.shape(), ms.null_space().shape());
+        assert!((ms.constraint_matrix() * &n).amax() < 1e-12);
+        let k = n.ncols();
+        assert!((n.transpose() * &n - DMatrix::<f64>::identity(k, k)).amax() < 1e-12);
+        let proj = ms.null_space() * (ms.null_space().transpose() * &n);
+        assert!((proj - &n).amax() < 1e-10);
+        // Sample matrices agree with the method.
+        let times = [0.0, 0.4, 1.0, 2.2, 10.0];
+        for d in 0..4 {
+            assert_eq!(
+                sample_matrix_on(poly, &times, d),
+                ms.sample_matrix(&times, d)
+            );
+        }
+        assert_eq!(
+            null_space_basis(&DMatrix::zeros(3, 3)).unwrap_err(),
+            MinSnapError::RankDeficient
+        );
     }
 
     #[test]

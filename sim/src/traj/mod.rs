@@ -115,7 +115,10 @@ pub mod sampler;
 pub mod zigzag;
 
 pub use analytic::{Circle, Hover, Lissajous2D, Lissajous3D};
-pub use minsnap::{MIN_WAYPOINT_SPACING_M, MinSnap, MinSnapError};
+pub use minsnap::{
+    MIN_WAYPOINT_SPACING_M, MinSnap, MinSnapError, normalised_coefficients, null_space_basis,
+    piecewise_from_normalised, sample_matrix_on,
+};
 pub use piecewise::{CsvError, PiecewiseError, PiecewisePolynomial, Poly7, SegmentCoeffs};
 pub use random_poly::{RandomPolynomial, sample_null_space_coords};
 pub use sampler::{SamplerError, WaypointSampler};

@@ -120,3 +120,33 @@ pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
     }
     worst
 }
+
+/// `<name>_grad_parity.json`: input rows, cost weights and the PyTorch module's c, cost and
+/// autograd ∂cost/∂x (see models/train/grad.py).
+#[derive(Debug, serde::Deserialize)]
+pub struct GradParity {
+    pub model: String,
+    pub input_dim: usize,
+    pub inputs: Vec<Vec<f64>>,
+    pub w: Vec<Vec<f64>>,
+    pub c: Vec<Vec<f64>>,
+    pub cost: Vec<f64>,
+    pub dcost_dx: Vec<Vec<f64>>,
+}
+
+impl GradParity {
+    pub fn x_f32(&self) -> Vec<f32> {
+        self.inputs.iter().flatten().map(|v| *v as f32).collect()
+    }
+
+    pub fn w_f32(&self) -> Vec<f32> {
+        self.w.iter().flatten().map(|v| *v as f32).collect()
+    }
+}
+
+pub fn read_grad_parity(path: &Path) -> GradParity {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("reading gradient fixture {}: {e}", path.display()));
+    serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("parsing gradient fixture {}: {e}", path.display()))
+}

@@ -17,9 +17,10 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
+/// A file of the simulator's bundled data (sim/data).
 fn data(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("data")
+        .join("../../sim/data")
         .join(name)
         .display()
         .to_string()
@@ -271,4 +272,77 @@ fn datagen_shards_concatenate_to_one_run() {
         whole.to_str().unwrap(),
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("lo <= hi"));
+}
+
+#[test]
+fn client_commands_refuse_remote_targets() {
+    for cmd in [
+        &[
+            "loadtest",
+            "--server",
+            "10.1.2.3:50051",
+            "--duration-s",
+            "1",
+        ][..],
+        &["latency", "--server", "http://example.com:50051"][..],
+        &["fly", "--server", "192.168.0.9:50051"][..],
+    ] {
+        let o = taco_sim(cmd);
+        assert!(!o.status.success(), "{cmd:?} accepted");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("--allow-remote"), "{cmd:?}: {err}");
+    }
+}
+
+/// A loopback port nothing listens on.
+fn closed_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[test]
+fn fly_without_a_server_keeps_the_nominal_gains_and_counts_every_miss() {
+    let nominal = taco_sim(&["fly", "--trajectory", &data("figure8.csv")]);
+    assert!(nominal.status.success());
+    let nominal = String::from_utf8_lossy(&nominal.stdout);
+    let err_line = nominal.lines().nth(1).unwrap();
+    let json = tmp("unreachable.json");
+    let url = format!("127.0.0.1:{}", closed_port());
+    let o = taco_sim(&[
+        "fly",
+        "--trajectory",
+        &data("figure8.csv"),
+        "--server",
+        &url,
+        "--vehicles",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    // Every tick of 5.78 s is a miss (unreachable, or skipped while backing off), and the
+    // flight is exactly the nominal one.
+    assert!(s.contains(&format!("vehicle 1: 5.78 s, {err_line}")), "{s}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for veh in v["vehicles"].as_array().unwrap() {
+        let st = &veh["loop_stats"];
+        assert_eq!(st["replies"], 0);
+        assert!(st["unreachable"].as_u64().unwrap() >= 2, "{st}");
+        let misses = ["late", "unreachable", "overloaded", "rejected", "skipped"]
+            .iter()
+            .map(|k| st[k].as_u64().unwrap())
+            .sum::<u64>();
+        assert_eq!(misses, 12, "{st}");
+        assert_eq!(st["fallbacks"], 0, "already on nominal");
+    }
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("gain request missed"),
+        "misses are logged: {err}"
+    );
 }

@@ -1,0 +1,262 @@
+//! The gRPC tuner adapter: `taco.v1.GainTuner/OptimizeGains` over a lazily connected tonic
+//! channel (tonic reconnects on the next call after a failure; the scheduler's backoff decides
+//! when that call happens), one vehicle per request, a deadline per request.
+
+use std::net::IpAddr;
+use std::time::{Duration, Instant};
+
+use taco_proto::pb;
+use taco_proto::pb::gain_tuner_client::GainTunerClient;
+use tonic::transport::{Channel, Endpoint, Uri};
+
+use crate::scheduler::Failure;
+use crate::tuner::{Snapshot, TuneError, TuneReply, TuneRequest, Tuner};
+
+/// `host:port` → `http://host:port`; URLs with a scheme are kept.
+pub fn normalize_url(url: &str) -> String {
+    if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    }
+}
+
+/// Whether `url` points at this machine: a loopback IP (127.0.0.0/8, ::1) or `localhost`.
+pub fn is_loopback(url: &str) -> Result<bool, String> {
+    let uri: Uri = normalize_url(url)
+        .parse()
+        .map_err(|e| format!("`{url}`: not a URL: {e}"))?;
+    let host = uri
+        .host()
+        .ok_or_else(|| format!("`{url}`: no host"))?
+        .trim_start_matches('[')
+        .trim_end_matches(']');
+    if host.eq_ignore_ascii_case("localhost") {
+        return Ok(true);
+    }
+    Ok(host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback()))
+}
+
+/// Refuses a non-loopback target unless `allow_remote`.
+pub fn check_target(url: &str, allow_remote: bool) -> Result<(), String> {
+    if is_loopback(url)? || allow_remote {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{url}` is not a loopback address; pass --allow-remote to target another machine"
+        ))
+    }
+}
+
+/// The failure a gRPC status code means for the scheduler.
+pub fn classify(code: tonic::Code) -> Failure {
+    match code {
+        tonic::Code::DeadlineExceeded | tonic::Code::Cancelled => Failure::Timeout,
+        tonic::Code::Unavailable => Failure::Unreachable,
+        tonic::Code::ResourceExhausted => Failure::Overloaded,
+        _ => Failure::Rejected,
+    }
+}
+
+fn v3(a: [f64; 3]) -> pb::Vec3 {
+    pb::Vec3 {
+        x: a[0],
+        y: a[1],
+        z: a[2],
+    }
+}
+
+/// A snapshot as a wire query (the reference as a lookahead).
+pub fn query_to_pb(vehicle_id: &str, s: &Snapshot) -> pb::VehicleQuery {
+    let [x, y, z, w] = s.quat_xyzw;
+    pb::VehicleQuery {
+        vehicle_id: vehicle_id.to_string(),
+        state: Some(pb::VehicleState {
+            velocity_world_m_s: Some(v3(s.vel_world_m_s)),
+            attitude: Some(pb::Quaternion { x, y, z, w }),
+            body_rates_body_rad_s: Some(v3(s.omega_body_rad_s)),
+            position_world_m: Some(v3(s.pos_world_m)),
+        }),
+        reference: Some(pb::vehicle_query::Reference::Lookahead(pb::Lookahead {
+            relative_position_m: s.lookahead_m.iter().map(|p| v3(*p)).collect(),
+        })),
+        weights: None,
+    }
+}
+
+/// Why a call failed: no answer in time, or a status.
+#[derive(Debug, Clone)]
+pub enum CallError {
+    Timeout,
+    Status(tonic::Status),
+}
+
+impl CallError {
+    pub fn code(&self) -> tonic::Code {
+        match self {
+            Self::Timeout => tonic::Code::DeadlineExceeded,
+            Self::Status(s) => s.code(),
+        }
+    }
+}
+
+impl std::fmt::Display for CallError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Timeout => write!(f, "no reply before the deadline"),
+            Self::Status(s) => write!(f, "{:?}: {}", s.code(), s.message()),
+        }
+    }
+}
+
+/// A `GainTuner` client asking for one vehicle's gains per call.
+#[derive(Debug, Clone)]
+pub struct GrpcTuner {
+    client: GainTunerClient<Channel>,
+    budget: Option<pb::SearchBudget>,
+}
+
+impl GrpcTuner {
+    /// A client for `url` that connects on first use (and reconnects after failures). Must be
+    /// called inside a tokio runtime.
+    pub fn connect_lazy(url: &str, connect_timeout: Duration) -> Result<Self, String> {
+        Ok(Self::from_channel(
+            endpoint(url, connect_timeout)?.connect_lazy(),
+        ))
+    }
+
+    pub fn from_channel(channel: Channel) -> Self {
+        Self {
+            client: GainTunerClient::new(channel),
+            budget: None,
+        }
+    }
+
+    /// Sends this search budget instead of the server's default.
+    pub fn with_budget(mut self, budget: Option<pb::SearchBudget>) -> Self {
+        self.budget = budget;
+        self
+    }
+
+    /// One OptimizeGains call; gives up (cancelling it) after `timeout`, which is also sent as
+    /// the gRPC deadline.
+    pub async fn optimize(
+        &self,
+        vehicles: Vec<pb::VehicleQuery>,
+        timeout: Duration,
+    ) -> Result<pb::OptimizeGainsResponse, CallError> {
+        let mut req = tonic::Request::new(pb::OptimizeGainsRequest {
+            vehicles,
+            budget: self.budget,
+            seed: None,
+        });
+        req.set_timeout(timeout);
+        let mut client = self.client.clone();
+        match tokio::time::timeout(timeout, client.optimize_gains(req)).await {
+            Err(_) => Err(CallError::Timeout),
+            Ok(Err(s)) => Err(CallError::Status(s)),
+            Ok(Ok(r)) => Ok(r.into_inner()),
+        }
+    }
+}
+
+/// An endpoint for `url` with the client's transport settings.
+pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, String> {
+    let url = normalize_url(url);
+    Ok(Endpoint::from_shared(url.clone())
+        .map_err(|e| format!("`{url}`: {e}"))?
+        .connect_timeout(connect_timeout)
+        .tcp_nodelay(true))
+}
+
+impl Tuner for GrpcTuner {
+    async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
+        let t0 = Instant::now();
+        let q = query_to_pb(&request.vehicle_id, &request.snapshot);
+        let r = self.optimize(vec![q], request.timeout).await.map_err(|e| {
+            let failure = classify(e.code());
+            TuneError::new(
+                failure,
+                format!("{e} (after {:.1} ms)", t0.elapsed().as_secs_f64() * 1e3),
+            )
+        })?;
+        let compute = r.timing.map_or(0.0, |t| t.compute_ms);
+        let choice = match &r.choices[..] {
+            [c] => c,
+            other => {
+                return Err(TuneError::new(
+                    Failure::Rejected,
+                    format!("expected 1 choice, got {}", other.len()),
+                ));
+            }
+        };
+        let gains = taco_proto::gains_from_pb(choice.gains, "choices[0].gains")
+            .map_err(|e| TuneError::new(Failure::Rejected, e.to_string()))?;
+        Ok(TuneReply {
+            gains,
+            predicted_cost: choice.predicted_cost,
+            server_compute_ms: compute,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_targets() {
+        for u in [
+            "127.0.0.1:50051",
+            "http://127.0.0.1:1",
+            "http://127.1.2.3:80",
+            "http://[::1]:50051",
+            "localhost:50051",
+            "http://LOCALHOST:1",
+        ] {
+            assert_eq!(is_loopback(u), Ok(true), "{u}");
+        }
+        for u in [
+            "10.0.0.1:50051",
+            "http://example.com:80",
+            "http://[2001:db8::1]:1",
+        ] {
+            assert_eq!(is_loopback(u), Ok(false), "{u}");
+            assert!(
+                check_target(u, false)
+                    .unwrap_err()
+                    .contains("--allow-remote")
+            );
+            assert!(check_target(u, true).is_ok());
+        }
+        assert!(is_loopback("http://").is_err());
+    }
+
+    #[test]
+    fn codes_map_to_failures() {
+        assert_eq!(classify(tonic::Code::Unavailable), Failure::Unreachable);
+        assert_eq!(
+            classify(tonic::Code::ResourceExhausted),
+            Failure::Overloaded
+        );
+        assert_eq!(classify(tonic::Code::DeadlineExceeded), Failure::Timeout);
+        assert_eq!(classify(tonic::Code::InvalidArgument), Failure::Rejected);
+        assert_eq!(classify(tonic::Code::Internal), Failure::Rejected);
+    }
+
+    #[test]
+    fn queries_convert_back_through_the_proto_crate() {
+        let s = Snapshot {
+            pos_world_m: [1.0, 2.0, 3.0],
+            vel_world_m_s: [0.1, 0.2, 0.3],
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+            omega_body_rad_s: [0.01, 0.02, 0.03],
+            lookahead_m: std::array::from_fn(|k| [k as f64 * 0.01, 0.0, -0.5]),
+        };
+        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s)).unwrap();
+        assert_eq!(q.vehicle_id, "cf7");
+        assert_eq!(q.obs.vel_world_m_s, s.vel_world_m_s);
+        assert_eq!(q.obs.pos_world_m, Some(s.pos_world_m));
+        assert_eq!(q.lookahead().unwrap(), s.lookahead_m);
+    }
+}

@@ -1,0 +1,21 @@
+//! taco's client side: the gain-scheduling loop every vehicle shares, its tuner and vehicle
+//! adapters, and the `taco-sim` command line's client commands.
+//!
+//! ```text
+//! scheduler   pure state machine of one vehicle: ticks, deadlines, misses, nominal fallback,
+//!             backoff (no I/O, no clock of its own)
+//! tuner       Snapshot (state + 1 s lookahead) and the Tuner trait
+//! grpc        Tuner over taco.v1.GainTuner/OptimizeGains (tonic), loopback check
+//! gain_loop   the driver: one Scheduler per vehicle of a Fleet, requests on tokio
+//! fly         SimFleet (the BatchSim adapter) and simulated flights
+//! queries     realistic requests from simulated flights (load and latency tests)
+//! loadtest    `taco-sim loadtest` and `taco-sim latency`
+//! ```
+pub mod fly;
+pub mod gain_loop;
+pub mod grpc;
+pub mod loadtest;
+pub mod queries;
+pub mod scheduler;
+pub mod stats;
+pub mod tuner;
