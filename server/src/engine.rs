@@ -172,6 +172,11 @@ impl PreparedOptimize {
     pub fn round_rows(&self) -> usize {
         self.round_rows
     }
+
+    /// Predictor rows of the whole search (all rounds).
+    pub fn total_rows(&self) -> usize {
+        self.ids.len() * self.cfg.candidates_per_vehicle()
+    }
 }
 
 /// The chosen gains of one vehicle.

@@ -35,8 +35,8 @@ struct Args {
     /// Candidate rows per search round and request (vehicles × (N + N_r)).
     #[arg(long, env = "TACO_MAX_ROUND_ROWS", default_value_t = Limits::default().max_round_rows)]
     max_round_rows: usize,
-    /// ONNX Runtime intra-op threads.
-    #[arg(long, env = "TACO_THREADS", default_value_t = 1)]
+    /// ONNX Runtime intra-op threads; 0 = one per available CPU.
+    #[arg(long, env = "TACO_THREADS", default_value_t = 0)]
     threads: usize,
     /// Default N: uniform samples per round (requests' zero budget fields take the defaults).
     #[arg(long, default_value_t = Budget::default().uniform_samples)]
@@ -56,6 +56,10 @@ struct Args {
     /// Seconds in-flight requests may take after SIGINT/SIGTERM.
     #[arg(long, default_value_t = ServeConfig::default().shutdown_grace.as_secs_f64())]
     shutdown_grace_s: f64,
+    /// Predicted work (ms) of one coalesced batch of OptimizeGains requests; a request alone
+    /// may take longer. Larger: fewer, bigger forward passes; smaller: lower latency.
+    #[arg(long, env = "TACO_MAX_BATCH_MS", default_value_t = ServeConfig::default().max_batch_time.as_secs_f64() * 1e3)]
+    max_batch_ms: f64,
     /// Pieces of an AdaptTrajectory trajectory.
     #[arg(long, default_value_t = Limits::default().max_trajectory_pieces)]
     max_trajectory_pieces: usize,
@@ -301,6 +305,10 @@ fn main() -> ExitCode {
         eprintln!("taco-server: --shutdown-grace-s must be a finite number >= 0");
         return ExitCode::from(2);
     }
+    if !(args.max_batch_ms.is_finite() && args.max_batch_ms >= 0.0) {
+        eprintln!("taco-server: --max-batch-ms must be a finite number >= 0");
+        return ExitCode::from(2);
+    }
     let config = EngineConfig {
         limits: Limits {
             max_vehicles: args.max_vehicles,
@@ -315,7 +323,12 @@ fn main() -> ExitCode {
             perturbation_std: args.perturbation_std,
         },
     };
-    let engine = match Engine::load(&args.model, args.threads, config) {
+    let threads = if args.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        args.threads
+    };
+    let engine = match Engine::load(&args.model, threads, config) {
         Ok(e) => e,
         Err(e) => {
             eprintln!(
@@ -329,6 +342,7 @@ fn main() -> ExitCode {
         model = %args.model.display(),
         name = %engine.info().name,
         version = %engine.info().version,
+        onnx_threads = threads,
         "model loaded"
     );
     let tls = match (&args.tls_cert, &args.tls_key) {
@@ -365,6 +379,7 @@ fn main() -> ExitCode {
     let serve_config = ServeConfig {
         max_pending: args.max_pending,
         shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
+        max_batch_time: Duration::from_secs_f64(args.max_batch_ms / 1e3),
         tls,
         auth_token,
     };

@@ -41,6 +41,8 @@ pub struct ServeConfig {
     /// After the shutdown signal, how long in-flight requests may take before the server
     /// stops anyway.
     pub shutdown_grace: Duration,
+    /// Predicted work of one coalesced batch (dynamic batching trades latency for passes).
+    pub max_batch_time: Duration,
     /// Serve TLS instead of plaintext.
     pub tls: Option<TlsPem>,
     /// Require `authorization: Bearer <token>` on GainTuner calls (health and reflection stay
@@ -53,6 +55,7 @@ impl Default for ServeConfig {
         Self {
             max_pending: 64,
             shutdown_grace: Duration::from_secs(10),
+            max_batch_time: Duration::from_millis(20),
             tls: None,
             auth_token: None,
         }
@@ -120,7 +123,8 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let tuner = TunerService::new(engine, config.max_pending.max(1)).map_err(ServeError::Engine)?;
+    let tuner = TunerService::new(engine, config.max_pending.max(1), config.max_batch_time)
+        .map_err(ServeError::Engine)?;
     let auth = BearerAuth::new(config.auth_token.as_deref());
     let flag = tuner.shutdown_flag();
     health.set_serving::<GainTunerServer<TunerService>>().await;
@@ -153,7 +157,7 @@ pub async fn serve(
         .add_service(health_svc)
         .add_service(reflection)
         .add_service(tuner)
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener), signal);
+        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), signal);
     let grace = async move {
         if draining_rx.await.is_err() {
             std::future::pending::<()>().await;

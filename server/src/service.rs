@@ -68,11 +68,16 @@ fn deadline(md: &MetadataMap, arrived: Instant) -> Option<Instant> {
 
 impl TunerService {
     /// `max_pending`: requests queued or running at once; more get RESOURCE_EXHAUSTED.
-    pub fn new(engine: Engine, max_pending: usize) -> std::io::Result<Self> {
+    /// `max_batch_time`: predicted work of one coalesced batch.
+    pub fn new(
+        engine: Engine,
+        max_pending: usize,
+        max_batch_time: Duration,
+    ) -> std::io::Result<Self> {
         let limits = *engine.limits();
         let info = Arc::new(convert::model_info_to_pb(engine.info()));
         Ok(Self {
-            batcher: Batcher::spawn(engine)?,
+            batcher: Batcher::spawn(engine, max_batch_time)?,
             limits,
             info,
             pending: Arc::new(Semaphore::new(max_pending)),
