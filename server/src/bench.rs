@@ -246,8 +246,8 @@ pub fn run(
         let t = engine.time_forward(rows, 5)?.as_secs_f64();
         ort_rate = ort_rate.max(rows as f64 * flops_row / t);
     }
-    // The floor uses the faster of the two measured rates.
-    let floor_rate = gemm1.max(ort_rate);
+    // The floor uses the fastest measured rate on as many cores as ONNX Runtime may use.
+    let floor_rate = if onnx_threads >= 2 { gemm2 } else { gemm1 }.max(ort_rate);
     let reference = Budget {
         uniform_samples: 4096,
         perturbations: 4096,
@@ -388,7 +388,7 @@ pub fn markdown(r: &BenchReport) -> String {
     s += &format!(
         "MLP {:.3} MFLOP/row; f32 GEMM (matrixmultiply sgemm) on the layer shapes: {:.1} GFLOP/s \
          (1 stream), {:.1} GFLOP/s (2 streams); ONNX Runtime forward (best of 512/2 048/8 192 rows): {:.1} GFLOP/s. \
-         FLOP floor = rows × MFLOP/row ÷ the faster single-stream rate.\n\n",
+         FLOP floor = rows × MFLOP/row ÷ the faster of the ONNX Runtime rate and the sgemm rate with as many streams as ONNX threads (max 2).\n\n",
         r.mlp_mflops_per_row, r.gemm_gflops_1_stream, r.gemm_gflops_2_streams, r.ort_gflops
     );
     s += "| N | N_r | iterations | rows/vehicle | p50 ms | p99 ms | FLOP floor ms | p50 / floor | mean regret | mean rel. regret |\n";
