@@ -10,6 +10,8 @@ use taco_sim::datagen::LOOKAHEAD_POINTS;
 use taco_sim::traj::PiecewisePolynomial;
 use taco_tuner::{Observation, Reference, VehicleQuery};
 
+pub mod service;
+
 /// Generated code for `taco.v1`.
 pub mod pb {
     #![allow(clippy::all, missing_docs)]
@@ -34,8 +36,15 @@ pub struct ConversionError {
     pub msg: String,
 }
 
+impl From<taco_tuner::api::InvalidField> for ConversionError {
+    fn from(e: taco_tuner::api::InvalidField) -> Self {
+        let taco_tuner::api::InvalidField { field, msg } = e;
+        Self { field, msg }
+    }
+}
+
 impl ConversionError {
-    fn new(field: impl Into<String>, msg: impl Into<String>) -> Self {
+    pub fn new(field: impl Into<String>, msg: impl Into<String>) -> Self {
         Self {
             field: field.into(),
             msg: msg.into(),
@@ -215,6 +224,52 @@ pub fn observation_from_pb(s: Option<pb::VehicleState>, field: &str) -> Result<O
             None => None,
         },
     })
+}
+
+fn vec3_to_pb([x, y, z]: [f64; 3]) -> pb::Vec3 {
+    pb::Vec3 { x, y, z }
+}
+
+/// Domain observation → wire vehicle state.
+pub fn observation_to_pb(o: &Observation) -> pb::VehicleState {
+    let Observation {
+        vel_world_m_s,
+        quat_xyzw: [x, y, z, w],
+        omega_body_rad_s,
+        pos_world_m,
+    } = *o;
+    pb::VehicleState {
+        velocity_world_m_s: Some(vec3_to_pb(vel_world_m_s)),
+        attitude: Some(pb::Quaternion { x, y, z, w }),
+        body_rates_body_rad_s: Some(vec3_to_pb(omega_body_rad_s)),
+        position_world_m: pos_world_m.map(vec3_to_pb),
+    }
+}
+
+/// Domain query → wire (the inverse of [`vehicle_query_from_pb`] for valid queries).
+pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
+    let VehicleQuery {
+        vehicle_id,
+        obs,
+        reference,
+        weights,
+    } = q;
+    pb::VehicleQuery {
+        vehicle_id: vehicle_id.clone(),
+        state: Some(observation_to_pb(obs)),
+        reference: Some(match reference {
+            Reference::Lookahead(l) => pb::vehicle_query::Reference::Lookahead(pb::Lookahead {
+                relative_position_m: l.iter().map(|p| vec3_to_pb(*p)).collect(),
+            }),
+            Reference::Trajectory { trajectory, t_s } => {
+                pb::vehicle_query::Reference::Trajectory(pb::TrajectoryReference {
+                    trajectory: Some(polynomial_to_pb(trajectory)),
+                    time_s: *t_s,
+                })
+            }
+        }),
+        weights: weights.as_ref().map(weights_to_pb),
+    }
 }
 
 /// Wire piecewise polynomial → domain (1 … [`MAX_PIECES`] pieces of 8 coefficients per axis).
@@ -519,6 +574,22 @@ mod tests {
                 .field,
             "vehicles[3].state"
         );
+    }
+
+    #[test]
+    fn vehicle_query_roundtrip() {
+        let q = VehicleQuery {
+            vehicle_id: "cf7".into(),
+            obs: Observation {
+                vel_world_m_s: [0.1, -0.2, 0.3],
+                quat_xyzw: [0.0, 0.6, 0.0, 0.8],
+                omega_body_rad_s: [1.0, 2.0, -3.0],
+                pos_world_m: Some([1.0, 2.0, 3.0]),
+            },
+            reference: Reference::Lookahead(std::array::from_fn(|k| [0.05 * k as f64, 0.0, 0.1])),
+            weights: Some([1.0, 1.0, 1.0, 0.1, 0.01, 0.0, 0.0, 1.0]),
+        };
+        assert_eq!(vehicle_query_from_pb(vehicle_query_to_pb(&q)).unwrap(), q);
     }
 
     #[test]

@@ -83,6 +83,13 @@ pub fn code_name(code: Code) -> &'static str {
     }
 }
 
+impl From<taco_tuner::api::InvalidField> for ServerError {
+    fn from(e: taco_tuner::api::InvalidField) -> Self {
+        let taco_tuner::api::InvalidField { field, msg } = e;
+        Self::InvalidArgument { field, msg }
+    }
+}
+
 impl From<ConversionError> for ServerError {
     fn from(e: ConversionError) -> Self {
         let ConversionError { field, msg } = e;

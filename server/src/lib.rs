@@ -11,7 +11,6 @@
 
 pub mod batcher;
 pub mod bench;
-pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod metrics;

@@ -14,10 +14,10 @@ use tonic::metadata::MetadataMap;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::batcher::{Batcher, Envelope, Job, Reply, parse_grpc_timeout};
-use crate::convert;
 use crate::engine::{Engine, Limits};
 use crate::error::{ServerError, code_name};
 use crate::metrics;
+use taco_proto::service as convert;
 
 /// Set once shutdown begins; requests arriving afterwards get UNAVAILABLE and open streams
 /// end with UNAVAILABLE.

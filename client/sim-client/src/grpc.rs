@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use taco_proto::pb;
 use taco_proto::pb::gain_tuner_client::GainTunerClient;
+use taco_tuner::{Observation, Reference, VehicleQuery};
 use tonic::transport::{Channel, Endpoint, Uri};
 
 use crate::scheduler::Failure;
@@ -58,30 +59,19 @@ pub fn classify(code: tonic::Code) -> Failure {
     }
 }
 
-fn v3(a: [f64; 3]) -> pb::Vec3 {
-    pb::Vec3 {
-        x: a[0],
-        y: a[1],
-        z: a[2],
-    }
-}
-
 /// A snapshot as a wire query (the reference as a lookahead).
 pub fn query_to_pb(vehicle_id: &str, s: &Snapshot) -> pb::VehicleQuery {
-    let [x, y, z, w] = s.quat_xyzw;
-    pb::VehicleQuery {
+    taco_proto::vehicle_query_to_pb(&VehicleQuery {
         vehicle_id: vehicle_id.to_string(),
-        state: Some(pb::VehicleState {
-            velocity_world_m_s: Some(v3(s.vel_world_m_s)),
-            attitude: Some(pb::Quaternion { x, y, z, w }),
-            body_rates_body_rad_s: Some(v3(s.omega_body_rad_s)),
-            position_world_m: Some(v3(s.pos_world_m)),
-        }),
-        reference: Some(pb::vehicle_query::Reference::Lookahead(pb::Lookahead {
-            relative_position_m: s.lookahead_m.iter().map(|p| v3(*p)).collect(),
-        })),
+        obs: Observation {
+            vel_world_m_s: s.vel_world_m_s,
+            quat_xyzw: s.quat_xyzw,
+            omega_body_rad_s: s.omega_body_rad_s,
+            pos_world_m: Some(s.pos_world_m),
+        },
+        reference: Reference::Lookahead(s.lookahead_m),
         weights: None,
-    }
+    })
 }
 
 /// Why a call failed: no answer in time, or a status.

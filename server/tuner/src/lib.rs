@@ -11,6 +11,7 @@
 //! request's vehicle `i` uses the stream (request seed, i)).
 
 pub mod adapt;
+pub mod api;
 pub mod query;
 
 pub use query::{ContextKind, Observation, QueryError, Reference, VehicleQuery};

@@ -1,23 +1,23 @@
-//! Wire ↔ engine conversions the proto crate does not provide (budget, responses, model
-//! info). Requests are validated here or by `taco_proto`; every error names its field path.
+//! Whole requests and answers of `taco.v1.GainTuner`: wire ↔ the domain types of
+//! `taco_tuner::api`. Requests are validated here (with the field conversions of the crate
+//! root); every error names its field path.
 
 use std::time::Duration;
 
-use taco_proto::{
+use taco_tuner::adapt::AdaptConfig;
+use taco_tuner::api::{
+    AdaptOutcome, AdaptRequest, Budget, BudgetRequest, GAIN_NAMES, GainChoice, Limits, ModelInfo,
+    OptimizeOutcome, OptimizeRequest, PredictOutcome, PredictionRow, Work,
+};
+
+use crate::{
     ConversionError, gains_from_pb, gains_to_pb, measures_to_pb, observation_from_pb, pb,
     polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb, vehicle_query_from_pb,
     weights_from_pb, weights_to_pb,
 };
-use taco_tuner::adapt::AdaptConfig;
-
-use crate::engine::{
-    AdaptOutcome, AdaptRequest, Budget, BudgetRequest, GAIN_NAMES, GainChoice, Limits, ModelInfo,
-    OptimizeOutcome, OptimizeRequest, PredictOutcome, PredictionRow, Work,
-};
-use crate::error::ServerError;
 
 /// Wire budget → per-request overrides (zero fields take the server's defaults).
-pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest, ServerError> {
+pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest, ConversionError> {
     let Some(pb::SearchBudget {
         uniform_samples,
         perturbations,
@@ -29,7 +29,7 @@ pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest, Serv
     };
     let count = |v: u32| (v != 0).then_some(v as usize);
     if !perturbation_std.is_finite() {
-        return Err(ServerError::invalid(
+        return Err(ConversionError::new(
             "budget.perturbation_std",
             format!("must be finite, got {perturbation_std}"),
         ));
@@ -57,7 +57,7 @@ pub fn budget_to_pb(b: &Budget) -> pb::SearchBudget {
 pub fn optimize_request(
     req: pb::OptimizeGainsRequest,
     limits: &Limits,
-) -> Result<OptimizeRequest, ServerError> {
+) -> Result<OptimizeRequest, ConversionError> {
     let pb::OptimizeGainsRequest {
         vehicles,
         budget,
@@ -80,18 +80,17 @@ pub fn optimize_request(
 pub fn predict_request(
     req: pb::PredictPerformanceRequest,
     limits: &Limits,
-) -> Result<Vec<PredictionRow>, ServerError> {
+) -> Result<Vec<PredictionRow>, ConversionError> {
     let pb::PredictPerformanceRequest { rows } = req;
     limits.check_rows(rows.len())?;
-    Ok(rows
-        .into_iter()
+    rows.into_iter()
         .enumerate()
         .map(|(i, r)| {
             prediction_row_from_pb(r)
                 .map(|(gains, query)| PredictionRow { gains, query })
                 .map_err(|e| e.under(&format!("rows[{i}]")))
         })
-        .collect::<Result<Vec<_>, ConversionError>>()?)
+        .collect()
 }
 
 fn ms(d: Duration) -> f64 {
@@ -127,14 +126,14 @@ fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
 pub fn stream_request(
     msg: pb::TuneStreamRequest,
     _limits: &Limits,
-) -> Result<OptimizeRequest, ServerError> {
+) -> Result<OptimizeRequest, ConversionError> {
     let pb::TuneStreamRequest {
         sequence: _,
         query,
         budget,
         seed,
     } = msg;
-    let query = query.ok_or_else(|| ServerError::invalid("query", "required"))?;
+    let query = query.ok_or_else(|| ConversionError::new("query", "required"))?;
     let vehicle = vehicle_query_from_pb(query).map_err(|e| e.under("query"))?;
     Ok(OptimizeRequest {
         vehicles: vec![vehicle],
@@ -163,7 +162,7 @@ pub fn stream_response(
 pub fn adapt_request(
     req: pb::AdaptTrajectoryRequest,
     limits: &Limits,
-) -> Result<AdaptRequest, ServerError> {
+) -> Result<AdaptRequest, ConversionError> {
     let pb::AdaptTrajectoryRequest {
         trajectory,
         state,
@@ -181,7 +180,7 @@ pub fn adapt_request(
     if let Some(t) = &trajectory
         && t.pieces.len() > limits.max_trajectory_pieces
     {
-        return Err(ServerError::invalid(
+        return Err(ConversionError::new(
             "trajectory.pieces",
             format!(
                 "{} pieces exceed the server's limit of {}",
@@ -193,7 +192,7 @@ pub fn adapt_request(
     let trajectory = polynomial_from_pb(trajectory, "trajectory")?;
     let obs = observation_from_pb(state, "state")?;
     if obs.pos_world_m.is_none() {
-        return Err(ServerError::invalid(
+        return Err(ConversionError::new(
             "state.position_world_m",
             "required for adaptation",
         ));
@@ -201,9 +200,9 @@ pub fn adapt_request(
     let gains = gains_from_pb(gains, "gains")?;
     let weights = weights_from_pb(weights, "weights")?;
     let d = AdaptConfig::default();
-    let real = |v: f64, name: &str, default: f64| -> Result<f64, ServerError> {
+    let real = |v: f64, name: &str, default: f64| -> Result<f64, ConversionError> {
         if !v.is_finite() || v < 0.0 {
-            Err(ServerError::invalid(
+            Err(ConversionError::new(
                 name,
                 format!("must be finite and >= 0 (0 = default), got {v}"),
             ))
@@ -214,7 +213,7 @@ pub fn adapt_request(
         }
     };
     if !start_time_s.is_finite() {
-        return Err(ServerError::invalid(
+        return Err(ConversionError::new(
             "start_time_s",
             format!("must be finite, got {start_time_s}"),
         ));
@@ -354,10 +353,8 @@ mod tests {
             ..Default::default()
         }))
         .unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "budget.perturbation_std: must be finite, got NaN"
-        );
+        assert_eq!(err.field, "budget.perturbation_std");
+        assert_eq!(err.msg, "must be finite, got NaN");
     }
 
     #[test]
@@ -389,11 +386,8 @@ mod tests {
             seed: None,
         };
         let err = optimize_request(req, &Limits::default()).unwrap_err();
-        assert!(
-            err.to_string()
-                .starts_with("vehicles[3].state.attitude: must be a unit quaternion"),
-            "{err}"
-        );
+        assert_eq!(err.field, "vehicles[3].state.attitude");
+        assert!(err.msg.starts_with("must be a unit quaternion"), "{err}");
         let too_many = pb::OptimizeGainsRequest {
             vehicles: vec![good; 3],
             ..Default::default()
@@ -403,9 +397,7 @@ mod tests {
             ..Limits::default()
         };
         let err = optimize_request(too_many, &limits).unwrap_err();
-        assert!(
-            err.to_string().starts_with("vehicles: 3 vehicles exceed"),
-            "{err}"
-        );
+        assert_eq!(err.field, "vehicles");
+        assert!(err.msg.starts_with("3 vehicles exceed"), "{err}");
     }
 }
