@@ -7,10 +7,12 @@
 //! tuner       Snapshot (state + 1 s lookahead) and the Tuner trait
 //! grpc        Tuner over taco.v1.GainTuner/OptimizeGains (tonic), loopback check
 //! gain_loop   the driver: one Scheduler per vehicle of a Fleet, requests on tokio
+//! eval        `taco-sim eval table2`: the paper's Table II (test sets, methods, servers)
 //! fly         SimFleet (the BatchSim adapter) and simulated flights
 //! queries     realistic requests from simulated flights (load and latency tests)
 //! loadtest    `taco-sim loadtest` and `taco-sim latency`
 //! ```
+pub mod eval;
 pub mod fly;
 pub mod gain_loop;
 pub mod grpc;

@@ -234,6 +234,50 @@ enum Cmd {
         #[arg(long)]
         allow_remote: bool,
     },
+    /// Experiments reproducing the paper (seeded; see client/sim-client/README.md).
+    Eval {
+        #[command(subcommand)]
+        which: EvalCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Table II: mean position error (crashes) of Nominal, TACO (Full) and TACO (No-Traj) on
+    /// the MinSnap, MinSnap-Hard, MinSnap-Varying, ZigZag and Lissajous test sets.
+    Table2 {
+        /// Trajectories per test set.
+        #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+        trajectories: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Test sets, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "minsnap,minsnap-hard,minsnap-varying,zigzag,lissajous", value_parser = taco_client::eval::TestSet::parse)]
+        sets: Vec<taco_client::eval::TestSet>,
+        /// Methods, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "nominal,full,notraj", value_parser = taco_client::eval::Method::parse)]
+        methods: Vec<taco_client::eval::Method>,
+        /// Folder with full.json and notraj.json (servers started by eval).
+        #[arg(long, default_value = "models")]
+        models_dir: PathBuf,
+        /// Use this running server for TACO (Full) instead of starting one.
+        #[arg(long)]
+        server_full: Option<String>,
+        /// Use this running server for TACO (No-Traj) instead of starting one.
+        #[arg(long)]
+        server_notraj: Option<String>,
+        /// Every reply is applied this long after its request (lockstep; multiple of 10 ms; the
+        /// real round trip must stay below it minus 5 ms for the run to be reproducible).
+        #[arg(long, default_value_t = 50)]
+        latency_ms: u32,
+        /// Write results.json, results.csv and table.md here (created).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        gain_loop: LoopArgs,
+        #[arg(long)]
+        allow_remote: bool,
+    },
 }
 
 /// The gain-scheduling loop's settings.
@@ -665,6 +709,82 @@ fn main() -> Result<()> {
             }
             if report.errors > 0 {
                 bail!("{} of {requests} requests failed", report.errors);
+            }
+        }
+        Cmd::Eval {
+            which:
+                EvalCmd::Table2 {
+                    trajectories,
+                    seed,
+                    sets,
+                    methods,
+                    models_dir,
+                    server_full,
+                    server_notraj,
+                    latency_ms,
+                    out,
+                    gain_loop,
+                    allow_remote,
+                },
+        } => {
+            use taco_client::eval::{EvalConfig, Method, ServerProcess, progress_bar, run_table2};
+            let cfg = EvalConfig {
+                sets,
+                methods,
+                trajectories: trajectories as usize,
+                seed,
+                latency_ms,
+                scheduler: gain_loop.config()?,
+            };
+            cfg.validate().map_err(anyhow::Error::msg)?;
+            let mut servers = std::collections::BTreeMap::new();
+            let mut children = Vec::new();
+            for (m, given) in [(Method::Full, server_full), (Method::NoTraj, server_notraj)] {
+                if !cfg.methods.contains(&m) {
+                    continue;
+                }
+                let url = match given {
+                    Some(u) => {
+                        check_target(&u, allow_remote).map_err(anyhow::Error::msg)?;
+                        normalize_url(&u)
+                    }
+                    None => {
+                        let bin = ServerProcess::default_bin().map_err(anyhow::Error::msg)?;
+                        let model = models_dir.join(m.model_file().expect("server method"));
+                        let p = ServerProcess::start(&bin, &model).map_err(anyhow::Error::msg)?;
+                        eprintln!(
+                            "{}: {} ({}, pid {})",
+                            m.title(),
+                            p.url,
+                            model.display(),
+                            p.pid()
+                        );
+                        let u = p.url.clone();
+                        children.push(p);
+                        u
+                    }
+                };
+                servers.insert(m, url);
+            }
+            let table = run_table2(&cfg, &servers, &progress_bar()).map_err(anyhow::Error::msg)?;
+            drop(children);
+            println!(
+                "Table II: {} trajectories per set, seed {}, replies applied {} ms after each request\n",
+                cfg.trajectories, cfg.seed, cfg.latency_ms
+            );
+            print!("{}", table.markdown());
+            println!("\nmean position error over the flight, m (crashes: error > 5 m, excluded)");
+            print!("{}", table.timing_text());
+            println!("total {:.1} s", table.wall_s);
+            if let Some(dir) = out {
+                std::fs::create_dir_all(&dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+                write_json(&dir.join("results.json"), &table)?;
+                std::fs::write(dir.join("results.csv"), table.csv())
+                    .with_context(|| format!("writing {}", dir.display()))?;
+                std::fs::write(dir.join("table.md"), table.markdown())
+                    .with_context(|| format!("writing {}", dir.display()))?;
+                println!("results -> {}", dir.display());
             }
         }
     }

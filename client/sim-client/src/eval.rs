@@ -1,0 +1,811 @@
+//! `taco-sim eval table2`: the paper's Table II — mean position error (crashes) of each gain
+//! method on five seeded test sets of trajectories.
+//!
+//! Test sets (each trajectory 6–10 s, drawn from its own ChaCha8 stream (seed, set, index), so
+//! trajectory i does not depend on how many are drawn; the vehicle starts in hover at the
+//! trajectory's start):
+//!
+//! | set | construction |
+//! |---|---|
+//! | `minsnap` | MinSnap through waypoints of the datasets' sampler (box [−2, 2]² × [0.5, 2.5] m, spacing 1–2.5 m), one average speed U(1, 2.5) m/s |
+//! | `minsnap-hard` | the same at U(1.5, 3.5) m/s |
+//! | `minsnap-varying` | the same waypoints, one speed U(1, 3) m/s per segment |
+//! | `zigzag` | piecewise linear (velocity jumps at each corner, like the datasets' ZigZag) through the same waypoints at U(1, 2.5) m/s |
+//! | `lissajous` | a 3-D Lissajous curve around (0, 0, 1.5) m — amplitudes U(0.5, 1.5) m in x, y and U(0, 0.3) m in z, ω U(0.5, 2) rad/s, random phases — interpolated by MinSnap through samples every ≤ 0.4 s (at rest at both ends); out of the training distribution |
+//!
+//! The duration T ~ U(6, 10) s is drawn first; the waypoint path is cut where its flight time
+//! reaches T (the last segment shortened).
+//!
+//! Methods: `nominal` ([`Gains::NOMINAL`], no server), `full` and `notraj` (the gain-scheduling
+//! loop of `fly --server`, lockstep, against a `taco-server` with `models/full.json` resp.
+//! `models/notraj.json`). For reproducibility every reply is applied exactly `latency_ms`
+//! after its request: [`PaddedTuner`] pads each round trip to `latency_ms − 5` ms (so it lands
+//! between two control steps), and counts the round trips that took longer (`overruns`: those
+//! replies land later and the run may differ from a rerun).
+//!
+//! Metric: mean position error over the flight; a flight that crashes (simulator flag:
+//! error > 5 m or non-finite state) or whose mean error exceeds 5 m counts as a crash and is
+//! excluded from the mean.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use taco_sim::control::Gains;
+use taco_sim::params::VehicleParams;
+use taco_sim::traj::{AnyTrajectory, Lissajous3D, MinSnap, Trajectory, WaypointSampler, ZigZag};
+
+use crate::fly::{FlySpec, VehicleReport, fly};
+use crate::gain_loop::{GainLoop, Pacing};
+use crate::grpc::GrpcTuner;
+use crate::scheduler::SchedulerConfig;
+use crate::tuner::{TuneError, TuneReply, TuneRequest, Tuner};
+
+/// Mean errors above this count as crashes, m.
+pub const CRASH_ERROR_M: f64 = 5.0;
+/// Trajectory durations, s.
+pub const DURATION_S: [f64; 2] = [6.0, 10.0];
+/// Draws whose reference acceleration peaks above this are redrawn, m/s²: the Crazyflie's
+/// thrust-to-weight ratio ≈ 2 allows ≈ 17 m/s² horizontally, and RotorPy's time allocation
+/// through sharp turns of random waypoints yields references up to 100 m/s² that no gains fly.
+pub const MAX_REF_ACC_M_S2: f64 = 20.0;
+
+/// Peak reference acceleration, sampled every 10 ms.
+fn peak_acc(t: &AnyTrajectory, duration_s: f64) -> f64 {
+    let n = (duration_s / 0.01).ceil() as usize;
+    (0..=n)
+        .map(|k| dist(&t.eval(k as f64 * 0.01).acc_world_m_s2, &[0.0; 3]))
+        .fold(0.0, f64::max)
+}
+
+/// One of Table II's test sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TestSet {
+    #[serde(rename = "minsnap")]
+    MinSnap,
+    #[serde(rename = "minsnap-hard")]
+    MinSnapHard,
+    #[serde(rename = "minsnap-varying")]
+    MinSnapVarying,
+    #[serde(rename = "zigzag")]
+    ZigZag,
+    Lissajous,
+}
+
+impl TestSet {
+    pub const ALL: [TestSet; 5] = [
+        TestSet::MinSnap,
+        TestSet::MinSnapHard,
+        TestSet::MinSnapVarying,
+        TestSet::ZigZag,
+        TestSet::Lissajous,
+    ];
+
+    /// Command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            TestSet::MinSnap => "minsnap",
+            TestSet::MinSnapHard => "minsnap-hard",
+            TestSet::MinSnapVarying => "minsnap-varying",
+            TestSet::ZigZag => "zigzag",
+            TestSet::Lissajous => "lissajous",
+        }
+    }
+
+    /// Column title (the paper's).
+    pub fn title(self) -> &'static str {
+        match self {
+            TestSet::MinSnap => "MinSnap",
+            TestSet::MinSnapHard => "MinSnap-Hard",
+            TestSet::MinSnapVarying => "MinSnap-Varying",
+            TestSet::ZigZag => "ZigZag",
+            TestSet::Lissajous => "Lissajous",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s.trim())
+            .ok_or_else(|| {
+                format!(
+                    "unknown test set `{s}` (expected one of {})",
+                    Self::ALL.map(|t| t.name()).join(", ")
+                )
+            })
+    }
+
+    fn index(self) -> u64 {
+        Self::ALL.iter().position(|&t| t == self).unwrap() as u64
+    }
+}
+
+/// One of Table II's gain methods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    Nominal,
+    Full,
+    #[serde(rename = "notraj")]
+    NoTraj,
+}
+
+impl Method {
+    pub const ALL: [Method; 3] = [Method::Nominal, Method::Full, Method::NoTraj];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Nominal => "nominal",
+            Method::Full => "full",
+            Method::NoTraj => "notraj",
+        }
+    }
+
+    /// Row title (the paper's).
+    pub fn title(self) -> &'static str {
+        match self {
+            Method::Nominal => "Nominal",
+            Method::Full => "TACO (Full)",
+            Method::NoTraj => "TACO (No-Traj)",
+        }
+    }
+
+    /// The model file (under the models folder) of a server-backed method.
+    pub fn model_file(self) -> Option<&'static str> {
+        match self {
+            Method::Nominal => None,
+            Method::Full => Some("full.json"),
+            Method::NoTraj => Some("notraj.json"),
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s.trim())
+            .ok_or_else(|| {
+                format!(
+                    "unknown method `{s}` (expected one of {})",
+                    Self::ALL.map(|m| m.name()).join(", ")
+                )
+            })
+    }
+}
+
+fn uniform(rng: &mut impl Rng, [lo, hi]: [f64; 2]) -> f64 {
+    lo + (hi - lo) * rng.random::<f64>()
+}
+
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// The datasets' waypoint sampler (datagen's defaults).
+fn sampler() -> WaypointSampler {
+    WaypointSampler::new([-2.0, -2.0, 0.5], [2.0, 2.0, 2.5], 1.0, 2.5)
+        .expect("valid sampler bounds")
+}
+
+/// Waypoints and per-segment speeds whose flight time Σ dᵢ/vᵢ is `t_s` (the last segment cut).
+fn waypoint_path(
+    rng: &mut ChaCha8Rng,
+    t_s: f64,
+    mut speed: impl FnMut(&mut ChaCha8Rng) -> f64,
+) -> Result<(Vec<[f64; 3]>, Vec<f64>), String> {
+    let pts = sampler().sample(64, None, rng).map_err(|e| e.to_string())?;
+    let mut wps = vec![pts[0]];
+    let mut speeds = Vec::new();
+    let mut t = 0.0;
+    for p in &pts[1..] {
+        let prev = *wps.last().unwrap();
+        let v = speed(rng);
+        let d = dist(&prev, p);
+        if t + d / v < t_s {
+            t += d / v;
+            wps.push(*p);
+            speeds.push(v);
+            continue;
+        }
+        let frac = (t_s - t) * v / d;
+        if frac * d > 0.3 {
+            wps.push(std::array::from_fn(|k| prev[k] + frac * (p[k] - prev[k])));
+            speeds.push(v);
+        }
+        return Ok((wps, speeds));
+    }
+    Err("64 waypoints are not enough for the duration".into())
+}
+
+fn draw(set: TestSet, rng: &mut ChaCha8Rng) -> Result<AnyTrajectory, String> {
+    let t_s = uniform(rng, DURATION_S);
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    Ok(match set {
+        TestSet::MinSnap | TestSet::MinSnapHard => {
+            let range = if set == TestSet::MinSnap {
+                [1.0, 2.5]
+            } else {
+                [1.5, 3.5]
+            };
+            let v = uniform(rng, range);
+            let (wps, _) = waypoint_path(rng, t_s, |_| v)?;
+            MinSnap::with_avg_speed(&wps, v)
+                .map_err(|e| err(&e))?
+                .into()
+        }
+        TestSet::MinSnapVarying => {
+            let (wps, speeds) = waypoint_path(rng, t_s, |r| uniform(r, [1.0, 3.0]))?;
+            MinSnap::with_segment_speeds(&wps, &speeds)
+                .map_err(|e| err(&e))?
+                .into()
+        }
+        TestSet::ZigZag => {
+            let v = uniform(rng, [1.0, 2.5]);
+            let (wps, _) = waypoint_path(rng, t_s, |_| v)?;
+            let knots: Vec<[f64; 3]> = wps[1..]
+                .iter()
+                .map(|p| std::array::from_fn(|a| p[a] - wps[0][a]))
+                .collect();
+            let durations: Vec<f64> = wps.windows(2).map(|w| dist(&w[0], &w[1]) / v).collect();
+            AnyTrajectory::ZigZag(ZigZag::new(wps[0], &knots, &durations).map_err(|e| err(&e))?)
+        }
+        TestSet::Lissajous => {
+            let l = Lissajous3D {
+                offset_world_m: [0.0, 0.0, 1.5],
+                amplitude_m: [
+                    uniform(rng, [0.5, 1.5]),
+                    uniform(rng, [0.5, 1.5]),
+                    uniform(rng, [0.0, 0.3]),
+                ],
+                freq_rad_s: std::array::from_fn(|_| uniform(rng, [0.5, 2.0])),
+                phase_rad: std::array::from_fn(|_| uniform(rng, [0.0, std::f64::consts::TAU])),
+            };
+            let n = (t_s / 0.4).ceil() as usize;
+            let dt = t_s / n as f64;
+            let wps: Vec<[f64; 3]> = (0..=n).map(|k| l.eval(k as f64 * dt).pos_world_m).collect();
+            MinSnap::with_durations(&wps, &vec![dt; n])
+                .map_err(|e| err(&e))?
+                .into()
+        }
+    })
+}
+
+/// Trajectory `index` of test set `set` for `seed` (redrawn from the same stream until it lasts
+/// 6–10 s and its reference acceleration stays below [`MAX_REF_ACC_M_S2`]).
+pub fn trajectory(set: TestSet, seed: u64, index: u64) -> Result<AnyTrajectory, String> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream((set.index() << 32) | index);
+    for _ in 0..10_000 {
+        let t = draw(set, &mut rng)?;
+        let d = t.duration_s().unwrap_or(f64::INFINITY);
+        if (DURATION_S[0]..=DURATION_S[1]).contains(&d) && peak_acc(&t, d) <= MAX_REF_ACC_M_S2 {
+            return Ok(t);
+        }
+    }
+    Err(format!(
+        "{} trajectory {index}: no feasible draw in 6–10 s",
+        set.name()
+    ))
+}
+
+/// The first `n` trajectories of `set`.
+pub fn test_set(set: TestSet, seed: u64, n: usize) -> Result<Vec<AnyTrajectory>, String> {
+    (0..n as u64).map(|i| trajectory(set, seed, i)).collect()
+}
+
+/// A tuner whose every reply takes at least `pad`: with lockstep pacing, replies then land at
+/// a fixed control step whatever the real round trip (when it is shorter than `pad`).
+pub struct PaddedTuner<T> {
+    inner: T,
+    pad: Duration,
+    overruns: AtomicU64,
+    calls: AtomicU64,
+    sum_us: AtomicU64,
+    max_us: AtomicU64,
+}
+
+impl<T: Tuner> PaddedTuner<T> {
+    pub fn new(inner: T, pad: Duration) -> Self {
+        Self {
+            inner,
+            pad,
+            overruns: AtomicU64::new(0),
+            calls: AtomicU64::new(0),
+            sum_us: AtomicU64::new(0),
+            max_us: AtomicU64::new(0),
+        }
+    }
+
+    /// Round trips that took longer than the pad so far.
+    pub fn overruns(&self) -> u64 {
+        self.overruns.load(Ordering::Relaxed)
+    }
+
+    /// Mean and max real round trip so far, ms.
+    pub fn round_trip_ms(&self) -> (f64, f64) {
+        let n = self.calls.load(Ordering::Relaxed).max(1) as f64;
+        (
+            self.sum_us.load(Ordering::Relaxed) as f64 / n / 1e3,
+            self.max_us.load(Ordering::Relaxed) as f64 / 1e3,
+        )
+    }
+}
+
+impl<T: Tuner> Tuner for PaddedTuner<T> {
+    async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
+        let t0 = tokio::time::Instant::now();
+        let r = self.inner.tune(request).await;
+        let us = t0.elapsed().as_micros() as u64;
+        self.calls.fetch_add(1, Ordering::Relaxed);
+        self.sum_us.fetch_add(us, Ordering::Relaxed);
+        self.max_us.fetch_max(us, Ordering::Relaxed);
+        if t0.elapsed() > self.pad {
+            self.overruns.fetch_add(1, Ordering::Relaxed);
+        } else {
+            tokio::time::sleep_until(t0 + self.pad).await;
+        }
+        r
+    }
+}
+
+/// A `taco-server` child process, killed on drop.
+pub struct ServerProcess {
+    child: Child,
+    pub url: String,
+}
+
+impl ServerProcess {
+    /// The server binary: `$TACO_SERVER_BIN`, else `taco-server` next to this executable.
+    pub fn default_bin() -> Result<PathBuf, String> {
+        if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
+            return Ok(p.into());
+        }
+        let exe = std::env::current_exe().map_err(|e| format!("current_exe: {e}"))?;
+        let p = exe.with_file_name("taco-server");
+        if p.exists() {
+            Ok(p)
+        } else {
+            Err(format!(
+                "{} missing: build it (cargo build --release -p taco-server), set TACO_SERVER_BIN or pass the server URLs",
+                p.display()
+            ))
+        }
+    }
+
+    /// Starts `bin --model MODEL --listen 127.0.0.1:0` and waits (≤ 60 s) for its
+    /// `listening on ADDR` line.
+    pub fn start(bin: &Path, model: &Path) -> Result<Self, String> {
+        let mut child = Command::new(bin)
+            .arg("--model")
+            .arg(model)
+            .args(["--listen", "127.0.0.1:0"])
+            .env(
+                "RUST_LOG",
+                std::env::var("TACO_SERVER_LOG").unwrap_or("warn".into()),
+            )
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .map_err(|e| format!("spawning {}: {e}", bin.display()))?;
+        let stdout = child.stdout.take().expect("piped stdout");
+        let mut server = ServerProcess {
+            child,
+            url: String::new(),
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut sent = false;
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                if !sent && let Some(a) = line.strip_prefix("listening on ") {
+                    sent = tx.send(a.trim().to_string()).is_ok();
+                }
+            }
+        });
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok(a) => {
+                    server.url = format!("http://{a}");
+                    return Ok(server);
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                    if let Ok(Some(s)) = server.child.try_wait() {
+                        return Err(format!("taco-server exited before listening: {s}"));
+                    }
+                    if Instant::now() > deadline {
+                        return Err("taco-server did not start in 60 s".into());
+                    }
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    return Err(format!(
+                        "taco-server ({}) closed stdout before listening",
+                        model.display()
+                    ));
+                }
+            }
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalConfig {
+    pub sets: Vec<TestSet>,
+    pub methods: Vec<Method>,
+    pub trajectories: usize,
+    pub seed: u64,
+    /// Every reply is applied this long after its request (a multiple of 10 ms, ≥ 10 ms).
+    pub latency_ms: u32,
+    #[serde(skip)]
+    pub scheduler: SchedulerConfig,
+}
+
+impl EvalConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.sets.is_empty() || self.methods.is_empty() || self.trajectories == 0 {
+            return Err("need at least one set, one method and one trajectory".into());
+        }
+        if self.latency_ms < 10 || !self.latency_ms.is_multiple_of(10) {
+            return Err("--latency-ms must be a multiple of 10, at least 10".into());
+        }
+        if f64::from(self.latency_ms) / 1e3 >= self.scheduler.deadline_s {
+            return Err("--latency-ms must be below the request deadline".into());
+        }
+        self.scheduler.validate()
+    }
+}
+
+/// One flight.
+#[derive(Debug, Clone, Serialize)]
+pub struct FlightResult {
+    pub index: usize,
+    pub duration_s: f64,
+    pub mean_err_m: f64,
+    pub rms_err_m: f64,
+    pub max_err_m: f64,
+    /// Simulator crash flag or mean error > 5 m.
+    pub crashed: bool,
+    pub requests: u64,
+    pub applied: u64,
+    pub misses: u64,
+    pub fallbacks: u64,
+}
+
+impl FlightResult {
+    fn of(v: &VehicleReport, index: usize) -> Self {
+        let s = v.loop_stats.unwrap_or_default();
+        Self {
+            index,
+            duration_s: v.duration_s,
+            mean_err_m: v.mean_err_m,
+            rms_err_m: v.rms_err_m,
+            max_err_m: v.max_err_m,
+            crashed: v.crashed || v.mean_err_m.is_nan() || v.mean_err_m > CRASH_ERROR_M,
+            requests: s.requests,
+            applied: s.replies,
+            misses: s.misses(),
+            fallbacks: s.fallbacks,
+        }
+    }
+}
+
+/// One method on one test set.
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    pub method: Method,
+    pub set: TestSet,
+    /// Mean of the flights' mean errors, crashes excluded (NaN → null when all crashed).
+    pub mean_err_m: Option<f64>,
+    pub crashes: usize,
+    pub flights: Vec<FlightResult>,
+    pub wall_s: f64,
+}
+
+/// A method's timing.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodTiming {
+    pub method: Method,
+    pub wall_s: f64,
+    pub flights: usize,
+    pub requests: u64,
+    pub misses: u64,
+    /// Round trips slower than the pad (see [`PaddedTuner`]).
+    pub latency_overruns: u64,
+    /// Real round trips (before padding), ms.
+    pub round_trip_mean_ms: f64,
+    pub round_trip_max_ms: f64,
+    pub server: Option<String>,
+}
+
+/// Everything `eval table2` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct Table2 {
+    pub config: EvalConfig,
+    pub cells: Vec<Cell>,
+    pub timing: Vec<MethodTiming>,
+    pub wall_s: f64,
+}
+
+/// Runs the table. `servers` maps each server-backed method to its URL.
+pub fn run_table2(
+    cfg: &EvalConfig,
+    servers: &BTreeMap<Method, String>,
+    progress: &ProgressBar,
+) -> Result<Table2, String> {
+    cfg.validate()?;
+    let t0 = Instant::now();
+    let params = VehicleParams::crazyflie();
+    let sets: Vec<(TestSet, Vec<Arc<AnyTrajectory>>)> = cfg
+        .sets
+        .iter()
+        .map(|&s| {
+            test_set(s, cfg.seed, cfg.trajectories)
+                .map(|v| (s, v.into_iter().map(Arc::new).collect()))
+        })
+        .collect::<Result<_, _>>()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| format!("tokio runtime: {e}"))?;
+    progress.set_length((cfg.methods.len() * sets.len() * cfg.trajectories) as u64);
+    let pad = Duration::from_millis(u64::from(cfg.latency_ms) - 5);
+    let mut cells = Vec::new();
+    let mut timing = Vec::new();
+    for &method in &cfg.methods {
+        let tm = Instant::now();
+        let tuner = match method {
+            Method::Nominal => None,
+            m => {
+                let url = servers
+                    .get(&m)
+                    .ok_or_else(|| format!("no server for {}", m.name()))?;
+                let _guard = rt.enter();
+                Some(Arc::new(PaddedTuner::new(
+                    GrpcTuner::connect_lazy(url, Duration::from_secs(2))?,
+                    pad,
+                )))
+            }
+        };
+        for (set, trajs) in &sets {
+            progress.set_message(format!("{} / {}", method.title(), set.title()));
+            let ts = Instant::now();
+            let reports: Vec<VehicleReport> = match &tuner {
+                None => {
+                    let spec = FlySpec {
+                        trajectories: trajs.clone(),
+                        params: params.clone(),
+                        gains: Gains::NOMINAL,
+                        record_traces: false,
+                        realtime_speed: None,
+                    };
+                    let out = fly::<GrpcTuner>(&spec, None).vehicles;
+                    progress.inc(trajs.len() as u64);
+                    out
+                }
+                Some(tuner) => {
+                    let mut out = Vec::with_capacity(trajs.len());
+                    for (i, t) in trajs.iter().enumerate() {
+                        let spec = FlySpec {
+                            trajectories: vec![t.clone()],
+                            params: params.clone(),
+                            gains: Gains::NOMINAL,
+                            record_traces: false,
+                            realtime_speed: None,
+                        };
+                        let mut gl = GainLoop::new(
+                            tuner.clone(),
+                            rt.handle().clone(),
+                            Pacing::Lockstep,
+                            &cfg.scheduler,
+                            vec![format!("{}-{}-{i}", method.name(), set.name())],
+                            &[Gains::NOMINAL],
+                            0.0,
+                        )?;
+                        out.extend(fly(&spec, Some(&mut gl)).vehicles);
+                        progress.inc(1);
+                    }
+                    out
+                }
+            };
+            let flights: Vec<FlightResult> = reports
+                .iter()
+                .enumerate()
+                .map(|(i, v)| FlightResult::of(v, i))
+                .collect();
+            let ok: Vec<f64> = flights
+                .iter()
+                .filter(|f| !f.crashed)
+                .map(|f| f.mean_err_m)
+                .collect();
+            cells.push(Cell {
+                method,
+                set: *set,
+                mean_err_m: (!ok.is_empty()).then(|| ok.iter().sum::<f64>() / ok.len() as f64),
+                crashes: flights.len() - ok.len(),
+                flights,
+                wall_s: ts.elapsed().as_secs_f64(),
+            });
+        }
+        let mine = cells.iter().filter(|c| c.method == method);
+        let (mut requests, mut misses, mut flights) = (0, 0, 0);
+        for c in mine {
+            flights += c.flights.len();
+            for f in &c.flights {
+                requests += f.requests;
+                misses += f.misses;
+            }
+        }
+        timing.push(MethodTiming {
+            method,
+            wall_s: tm.elapsed().as_secs_f64(),
+            flights,
+            requests,
+            misses,
+            latency_overruns: tuner.as_ref().map_or(0, |t| t.overruns()),
+            round_trip_mean_ms: tuner.as_ref().map_or(0.0, |t| t.round_trip_ms().0),
+            round_trip_max_ms: tuner.as_ref().map_or(0.0, |t| t.round_trip_ms().1),
+            server: servers.get(&method).cloned(),
+        });
+    }
+    progress.finish_and_clear();
+    Ok(Table2 {
+        config: cfg.clone(),
+        cells,
+        timing,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress_bar() -> ProgressBar {
+    let pb = ProgressBar::new(0);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} flights, eta {eta} — {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    pb
+}
+
+impl Table2 {
+    pub fn cell(&self, method: Method, set: TestSet) -> Option<&Cell> {
+        self.cells
+            .iter()
+            .find(|c| c.method == method && c.set == set)
+    }
+
+    /// The paper-style table: rows methods, columns sets, cells "mean error (crashes)", m.
+    pub fn markdown(&self) -> String {
+        let sets = &self.config.sets;
+        let mut s = String::from("| Method |");
+        for t in sets {
+            s += &format!(" {} |", t.title());
+        }
+        s += "\n|---|";
+        s += &"---|".repeat(sets.len());
+        s += "\n";
+        for &m in &self.config.methods {
+            s += &format!("| {} |", m.title());
+            for &t in sets {
+                let c = self.cell(m, t).expect("every cell is run");
+                match c.mean_err_m {
+                    Some(e) => s += &format!(" {e:.3} ({}) |", c.crashes),
+                    None => s += &format!(" — ({}) |", c.crashes),
+                }
+            }
+            s += "\n";
+        }
+        s
+    }
+
+    /// One line per flight.
+    pub fn csv(&self) -> String {
+        let mut s = String::from(
+            "method,set,trajectory,duration_s,mean_err_m,rms_err_m,max_err_m,crashed,requests,applied,misses,fallbacks\n",
+        );
+        for c in &self.cells {
+            for f in &c.flights {
+                s += &format!(
+                    "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+                    c.method.name(),
+                    c.set.name(),
+                    f.index,
+                    f.duration_s,
+                    f.mean_err_m,
+                    f.rms_err_m,
+                    f.max_err_m,
+                    f.crashed,
+                    f.requests,
+                    f.applied,
+                    f.misses,
+                    f.fallbacks
+                );
+            }
+        }
+        s
+    }
+
+    /// Timing lines.
+    pub fn timing_text(&self) -> String {
+        let mut s = String::new();
+        for t in &self.timing {
+            s += &format!(
+                "{}: {} flights in {:.1} s",
+                t.method.title(),
+                t.flights,
+                t.wall_s
+            );
+            if t.requests > 0 {
+                s += &format!(
+                    ", {} requests, {} misses, round trip mean {:.1} ms / max {:.1} ms ({} over the {} ms pad)",
+                    t.requests,
+                    t.misses,
+                    t.round_trip_mean_ms,
+                    t.round_trip_max_ms,
+                    t.latency_overruns,
+                    self.config.latency_ms - 5
+                );
+            }
+            s += "\n";
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_set_draws_6_to_10_s_deterministically() {
+        for set in TestSet::ALL {
+            let a = test_set(set, 7, 20).unwrap();
+            let b = test_set(set, 7, 3).unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!(x, y, "{set:?}: trajectory i does not depend on n");
+            }
+            for t in &a {
+                let d = t.duration_s().unwrap();
+                assert!((6.0..=10.0).contains(&d), "{set:?}: {d}");
+                let p = t.eval(0.0).pos_world_m;
+                assert!(p.iter().all(|v| v.is_finite()));
+            }
+            assert_ne!(a[0], test_set(set, 8, 1).unwrap()[0]);
+        }
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for s in TestSet::ALL {
+            assert_eq!(TestSet::parse(s.name()).unwrap(), s);
+        }
+        for m in Method::ALL {
+            assert_eq!(Method::parse(m.name()).unwrap(), m);
+        }
+        assert!(TestSet::parse("figure8").is_err());
+    }
+}

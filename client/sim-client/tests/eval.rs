@@ -1,0 +1,97 @@
+//! `taco-sim eval table2` against the real `taco-server` (started by eval itself from the
+//! binary next to `taco-sim` or `$TACO_SERVER_BIN`, with the shipped models): a tiny run of
+//! every set and method completes, writes results.json / results.csv / table.md, and is
+//! reproducible.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use taco_e2e::workspace_root;
+
+fn server_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
+        return p.into();
+    }
+    let p = Path::new(env!("CARGO_BIN_EXE_taco-sim")).with_file_name("taco-server");
+    assert!(
+        p.exists(),
+        "{} missing: build the server first (cargo build -p taco-server, same profile) or set TACO_SERVER_BIN",
+        p.display()
+    );
+    p
+}
+
+fn run(out: &Path, methods: &str) -> serde_json::Value {
+    assert!(
+        std::env::var_os("ORT_DYLIB_PATH").is_some(),
+        "ORT_DYLIB_PATH is unset: run the tests with scripts/test"
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_taco-sim"))
+        .current_dir(workspace_root())
+        .env("TACO_SERVER_BIN", server_bin())
+        .args(["eval", "table2", "--trajectories", "1", "--seed", "3"])
+        .args(["--methods", methods])
+        // A generous reply delay: the round trip stays below it on a loaded test machine, so
+        // every reply lands at the same control step in both runs.
+        .args(["--latency-ms", "100", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    if methods.contains("full") {
+        assert!(stdout.contains("| TACO (Full) |"), "{stdout}");
+    }
+    assert!(out.join("results.csv").exists() && out.join("table.md").exists());
+    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+}
+
+/// A tiny table with every set and method completes with finite, well-formed numbers. Only
+/// the Nominal rows are compared across runs: TACO's rows depend on when replies arrive
+/// (a reply later than `--latency-ms` lands a step later) and are not bit-reproducible yet on
+/// a loaded machine (see docs/results.md).
+#[test]
+fn tiny_table2_runs_and_nominal_is_reproducible() {
+    let dir = std::env::temp_dir().join(format!("taco-eval-{}", std::process::id()));
+    let a = run(&dir.join("a"), "nominal,full,notraj");
+    let b = run(&dir.join("b"), "nominal");
+    let cells = a["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 3 * 5, "3 methods × 5 sets");
+    for c in cells {
+        let flights = c["flights"].as_array().unwrap();
+        assert_eq!(flights.len(), 1);
+        for f in flights {
+            let e = f["mean_err_m"].as_f64().unwrap();
+            assert!(e.is_finite() && e >= 0.0, "{f}");
+            let d = f["duration_s"].as_f64().unwrap();
+            assert!((6.0..=10.0).contains(&d), "{f}");
+            if c["method"] != "nominal" {
+                // One request per 0.5 s of flight (a crash ends the flight early).
+                let min = if f["crashed"] == true { 1 } else { 12 };
+                let requests = f["requests"].as_u64().unwrap();
+                assert!(requests >= min, "{f}");
+                assert!(f["misses"].as_u64().unwrap() <= requests, "{f}");
+            }
+        }
+    }
+    assert_eq!(a["timing"].as_array().unwrap().len(), 3);
+    let nominal = |v: &serde_json::Value| -> Vec<serde_json::Value> {
+        v["cells"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["method"] == "nominal")
+            .map(|c| {
+                let mut c = c.clone();
+                c.as_object_mut().unwrap().remove("wall_s");
+                c
+            })
+            .collect()
+    };
+    assert_eq!(nominal(&a).len(), 5);
+    assert_eq!(nominal(&a), nominal(&b), "two Nominal runs differ");
+    let _ = std::fs::remove_dir_all(&dir);
+}
