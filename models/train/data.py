@@ -187,7 +187,11 @@ def dataset_info(ds: Dataset) -> dict:
     cfg = ds.manifest["config"]
     gps = int(cfg.get("gains_per_state", 1))
     cmd = (f"taco-sim datagen --samples {ds.manifest['samples_total']} --seed {cfg['seed']}"
-           + (f" --gains-per-state {gps}" if gps != 1 else "") + f" --out {ds.path}")
+           + (f" --gains-per-state {gps}" if gps != 1 else "")
+           + (" --speed {}:{}".format(*cfg["speed_m_s"]) if cfg["speed_m_s"] != [0.5, 3.0] else "")
+           + (f" --closed-loop-fraction {cfg['closed_loop_fraction']}"
+              if cfg.get("closed_loop_fraction", 0) else "")
+           + f" --out {ds.path}")
     return {
         "path_hint": ds.path,
         "samples": int(ds.manifest["samples"]),

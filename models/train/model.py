@@ -49,6 +49,19 @@ class TargetTransform:
         self.y_cap = np.where(self.log_mask, np.log(np.maximum(self.c_max + self.shift, 1e-30)),
                               0.0)
 
+    @classmethod
+    def of_model(cls, kind: str, model: "TacoMLP") -> "TargetTransform":
+        """The transform a trained model was built with (from its buffers), for warm starts
+        that keep the model's training space."""
+        t = cls.__new__(cls)
+        t.kind = kind
+        t.log_mask = model.log_mask.numpy().astype(bool)
+        t.shift = model.shift.double().numpy()
+        t.c_min = model.c_min.double().numpy()
+        t.c_max = model.c_max.double().numpy()
+        t.y_cap = model.y_cap.double().numpy()
+        return t
+
     def __call__(self, c: np.ndarray) -> np.ndarray:
         c = c.astype(np.float64)
         y = c.copy()
@@ -95,6 +108,16 @@ class TacoMLP(nn.Module):
         c_log = torch.exp(torch.minimum(y, self.y_cap)) - self.shift
         c = torch.where(self.log_mask, c_log, y)
         return torch.minimum(torch.maximum(c, self.c_min), self.c_max)
+
+
+def model_from_state_dict(sd: dict) -> TacoMLP:
+    """A model with the shapes, normalisation and weights of a saved state dict."""
+    hidden = [sd[f"net.{2 * i}.weight"].shape[0] for i in range(len(HIDDEN))]
+    n = lambda k: sd[k].numpy()  # noqa: E731
+    m = TacoMLP(n("x_mean"), n("x_std"), n("y_mean"), n("y_std"), n("log_mask"), n("shift"),
+                n("y_cap"), n("c_min"), n("c_max"), hidden=hidden, n_out=sd["y_mean"].shape[0])
+    m.load_state_dict(sd)
+    return m
 
 
 def build_model(x_train: np.ndarray, c_train: np.ndarray, transform: TargetTransform) -> TacoMLP:

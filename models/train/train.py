@@ -10,6 +10,12 @@ Writes, with --out: <out>/<model>.onnx, <out>/<model>.json (metadata),
 <out>/fixtures/<model>_parity.json and <out>/plots/<model>_*.png. Always writes
 <run-dir>/summary.json (history + metrics) and <run-dir>/checkpoint.pt (re-export without
 retraining: --resume <run-dir>/checkpoint.pt --epochs 0).
+
+Warm start (`--init-from CKPT`): fine-tune a trained model on another dataset (e.g. the
+closed-loop states of `taco-sim datagen --closed-loop-fraction`). The model keeps its
+normalisation, target transform and output range, so its training space is unchanged: the crash
+penalty is the model's output maximum and the new training targets are clipped to its output
+range (a non-crashed sample worse than a crash counts as a crash).
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ import torch
 from . import data as D
 from . import export as E
 from . import metrics as M
-from .model import TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model
+from .model import (TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model,
+                    model_from_state_dict)
 
 
 def parse_args(argv=None):
@@ -57,6 +64,9 @@ def parse_args(argv=None):
     p.add_argument("--out", help="export folder (models/); no export without it")
     p.add_argument("--run-dir", required=True, help="folder for checkpoint.pt and summary.json")
     p.add_argument("--resume", help="checkpoint.pt to start from (with --epochs 0: re-export)")
+    p.add_argument("--init-from", help="checkpoint.pt to fine-tune (warm start, module docs)")
+    p.add_argument("--extra-val", nargs="*", default=[],
+                   help="further validation datasets, reported under extra_validation")
     p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
     return p.parse_args(argv)
 
@@ -220,11 +230,30 @@ def main(argv=None) -> dict:
         if other.manifest["config"]["gain_bounds"] != bounds:
             raise SystemExit(f"{other.path}: gain bounds differ from the training set's")
 
-    penalty = D.crash_penalty(train.measures, train.crashed)
-    c_tr = D.targets(train, penalty)
+    if args.resume and args.init_from:
+        raise SystemExit("--resume and --init-from exclude each other")
+    warm_start = None
+    if args.init_from:
+        init = torch.load(args.init_from, weights_only=False)
+        model = model_from_state_dict(init["state_dict"])
+        if model.d_in != train.x.shape[1]:
+            raise SystemExit(f"--init-from: the model has {model.d_in} inputs, the data "
+                             f"{train.x.shape[1]}")
+        transform = TargetTransform.of_model(args.target_transform, model)
+        penalty = transform.c_max.astype(np.float32)
+        c_tr = np.clip(D.targets(train, penalty), transform.c_min, transform.c_max) \
+            .astype(np.float32)
+        warm_start = {"checkpoint": args.init_from, "previous_steps": init.get("steps", 0),
+                      "previous_wall_time_s": init.get("wall_time_s", 0.0),
+                      "previous_epochs": len(init.get("history", [])),
+                      "previous_command": (init.get("args") or {}).get("data")}
+        log(f"warm start from {args.init_from} ({warm_start['previous_steps']} steps)")
+    else:
+        penalty = D.crash_penalty(train.measures, train.crashed)
+        c_tr = D.targets(train, penalty)
+        transform = TargetTransform(args.target_transform, c_tr)
+        model = build_model(train.x, c_tr, transform)
     baseline = c_tr.mean(axis=0, dtype=np.float64)  # the predict-the-mean baseline
-    transform = TargetTransform(args.target_transform, c_tr)
-    model = build_model(train.x, c_tr, transform)
     history = []
     if args.resume:
         ckpt = torch.load(args.resume, weights_only=False)
@@ -246,17 +275,27 @@ def main(argv=None) -> dict:
     wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history) \
         if args.epochs > 0 else (0.0, 0)
     prev = torch.load(args.resume, weights_only=False) if args.resume else {}
+    if warm_start:
+        prev = {"wall_time_s": warm_start["previous_wall_time_s"],
+                "steps": warm_start["previous_steps"]}
     wall_total = prev.get("wall_time_s", 0.0) + wall
     steps_total = prev.get("steps", 0) + steps
     torch.save({"state_dict": model.state_dict(), "history": history, "wall_time_s": wall_total,
-                "steps": steps_total, "args": vars(args)},
+                "steps": steps_total, "args": vars(args), "warm_start": warm_start},
                os.path.join(args.run_dir, "checkpoint.pt"))
 
     log("evaluating")
     validation = evaluate(model, val, penalty, baseline, args.cost_weights, rank)
+    for path in args.extra_val:
+        extra = D.load_dataset(path, args.model, verify)
+        validation.setdefault("extra_validation", {})[path] = evaluate(
+            model, extra, penalty, baseline, args.cost_weights,
+            extra if extra.gains_per_state > 1 else None)
+        log(f"{path}: J R² {validation['extra_validation'][path]['cost_all_rows']['r2']:.4f}")
     training = {
         "epochs": round(steps_total / math.ceil(train.samples / args.batch), 3),
         "steps": steps_total,
+        "epochs_this_run": round(steps / math.ceil(train.samples / args.batch), 3),
         "epochs_planned": args.epochs,
         "time_budget_s": args.time_budget_s,
         "batch": args.batch,
@@ -269,6 +308,7 @@ def main(argv=None) -> dict:
         "loss": "MSE on standardised transformed targets",
         "target_transform": transform.describe(),
         "crash_penalty": dict(zip(D.MEASURE_NAMES, map(float, penalty))),
+        "warm_start": warm_start,
         "hidden": list(model.hidden),
         "parameters": n_params,
         "wall_time_s": round(wall_total, 1),

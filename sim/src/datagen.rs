@@ -4,6 +4,16 @@
 //! τ(t), random gains, rolls the closed loop out for H steps and records
 //! (g, o, τ̄, c) plus the current position error (for the No-Traj ablation).
 //!
+//! Closed-loop states (`closed_loop_fraction` > 0): the perturbed states above stay within
+//! ±0.2 m / ±0.3 m/s of the reference, but a vehicle whose gains are scheduled in closed loop
+//! (TACO itself, every 0.5 s) drifts much further — after a ZigZag corner 1–2 m and 1–2 m/s off,
+//! where the predictor had never seen data and chose gains that crashed. A closed-loop sample
+//! state is instead the state reached at t by flying the trajectory from hover at its start
+//! with gains redrawn uniformly from the gain box every `closed_loop_gain_hold_s` (the visited
+//! distribution of a gain scheduler, as in DAgger's on-policy data, without needing a model).
+//! Flights that crashed before t, or ended further than `closed_loop_max_pos_err_m` off the
+//! reference, keep the perturbed state.
+//!
 //! Determinism: sample `i` draws from its own RNG stream (seed, i) and its trajectory from the
 //! stream (seed, ⌊i / samples_per_trajectory⌋), so any index range — a shard — reproduces
 //! exactly the rows a single run would write there, whatever the thread count or block size.
@@ -18,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::batch::{BatchSim, VehicleSetup};
+use crate::batch::{BatchSim, VehicleSetup, VehicleStatus};
 use crate::bench::GAIN_BOUNDS;
 use crate::control::Gains;
 use crate::dynamics::{Model, VehicleState};
@@ -76,6 +86,15 @@ pub struct DatagenConfig {
     pub vel_offset_m_s: f64,
     pub att_offset_rad: f64,
     pub rate_offset_rad_s: f64,
+    /// Fraction of sample states taken from closed-loop flights (module docs); 0 = none.
+    #[serde(default)]
+    pub closed_loop_fraction: f64,
+    /// How long each random gain set of a closed-loop flight is held, s.
+    #[serde(default = "half_second")]
+    pub closed_loop_gain_hold_s: f64,
+    /// Closed-loop states further than this from the reference keep the perturbed state, m.
+    #[serde(default = "three_metres")]
+    pub closed_loop_max_pos_err_m: f64,
     pub horizon_steps: u64,
     pub dt_s: f64,
     pub lookahead_dt_s: f64,
@@ -84,6 +103,14 @@ pub struct DatagenConfig {
 
 fn one() -> u64 {
     1
+}
+
+fn half_second() -> f64 {
+    0.5
+}
+
+fn three_metres() -> f64 {
+    3.0
 }
 
 impl Default for DatagenConfig {
@@ -103,6 +130,9 @@ impl Default for DatagenConfig {
             vel_offset_m_s: 0.3,
             att_offset_rad: 0.1,
             rate_offset_rad_s: 0.5,
+            closed_loop_fraction: 0.0,
+            closed_loop_gain_hold_s: half_second(),
+            closed_loop_max_pos_err_m: three_metres(),
             horizon_steps: 100,
             dt_s: 0.01,
             lookahead_dt_s: 0.05,
@@ -156,6 +186,27 @@ impl DatagenConfig {
                 return Err(format!("{name} must be finite and >= 0, got {v}"));
             }
         }
+        if !(0.0..=1.0).contains(&self.closed_loop_fraction) {
+            return Err(format!(
+                "closed_loop_fraction must be in [0, 1], got {}",
+                self.closed_loop_fraction
+            ));
+        }
+        if !(self.closed_loop_gain_hold_s.is_finite()
+            && self.closed_loop_gain_hold_s >= self.dt_s
+            && self.closed_loop_gain_hold_s <= 60.0)
+        {
+            return Err(format!(
+                "closed_loop_gain_hold_s must be in [dt_s, 60], got {}",
+                self.closed_loop_gain_hold_s
+            ));
+        }
+        if !(self.closed_loop_max_pos_err_m.is_finite() && self.closed_loop_max_pos_err_m > 0.0) {
+            return Err(format!(
+                "closed_loop_max_pos_err_m must be finite and > 0, got {}",
+                self.closed_loop_max_pos_err_m
+            ));
+        }
         WaypointSampler::new(
             self.box_min_m,
             self.box_max_m,
@@ -198,6 +249,7 @@ impl SampleBlock {
 const TRAJ_SALT: u64 = 0x7ac0_7a1e_c70e_0001;
 const SAMPLE_SALT: u64 = 0x7ac0_5a3b_1e00_0002;
 const GAIN_SALT: u64 = 0x7ac0_9a17_0000_0003;
+const CLOSED_LOOP_SALT: u64 = 0x7ac0_c10d_0000_0004;
 
 fn stream(seed: u64, salt: u64, index: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt);
@@ -361,6 +413,111 @@ fn sample_init(
     }
 }
 
+/// Replaces the perturbed states of the block's closed-loop sample states (module docs) by the
+/// states their closed-loop flights reach. `inits[j]` is sample `first + j`.
+fn apply_closed_loop(
+    cfg: &DatagenConfig,
+    model: &Model,
+    first: u64,
+    inits: &mut [SampleInit],
+) -> Result<(), String> {
+    if cfg.closed_loop_fraction <= 0.0 {
+        return Ok(());
+    }
+    let hold_steps = ((cfg.closed_loop_gain_hold_s / cfg.dt_s).round() as u64).max(1);
+    // One flight per sample state (the first sample of each run of `gains_per_state`).
+    struct Flight {
+        state_index: u64,
+        at_step: u64,
+        rng: ChaCha8Rng,
+    }
+    let mut flights = Vec::new();
+    let mut setups = Vec::new();
+    for (j, s) in inits.iter().enumerate() {
+        let i = first + j as u64;
+        let state_index = i / cfg.gains_per_state;
+        if !i.is_multiple_of(cfg.gains_per_state) && j != 0 {
+            continue;
+        }
+        let mut rng = stream(cfg.seed, CLOSED_LOOP_SALT, state_index);
+        if rng.random::<f64>() >= cfg.closed_loop_fraction {
+            continue;
+        }
+        let at_step = (s.setup.t0_s / cfg.dt_s).round() as u64;
+        let start = s.setup.trajectory.eval(0.0).pos_world_m;
+        let gains = Gains::from_array(std::array::from_fn(|k| {
+            uniform(&mut rng, cfg.gain_bounds[k])
+        }));
+        setups.push(VehicleSetup {
+            state: VehicleState::hover_at(&cfg.vehicle, start),
+            gains,
+            trajectory: s.setup.trajectory.clone(),
+            t0_s: 0.0,
+        });
+        flights.push(Flight {
+            state_index,
+            at_step,
+            rng,
+        });
+    }
+    if flights.is_empty() {
+        return Ok(());
+    }
+    let mut order: Vec<usize> = (0..flights.len()).collect();
+    order.sort_by_key(|&f| flights[f].at_step);
+    let mut reached: Vec<Option<VehicleState>> = vec![None; flights.len()];
+    let mut sim = BatchSim::new(model.clone(), setups);
+    let mut next = 0;
+    let mut step = 0u64;
+    while next < order.len() {
+        while next < order.len() && flights[order[next]].at_step == step {
+            let f = order[next];
+            let st = sim.state(f);
+            let r = sim.reference(f).pos_world_m;
+            let err = (0..3)
+                .map(|a| (st.pos_world_m[a] - r[a]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            if matches!(sim.status(f), VehicleStatus::Flying)
+                && err <= cfg.closed_loop_max_pos_err_m
+            {
+                reached[f] = Some(st);
+            }
+            next += 1;
+        }
+        if next == order.len() {
+            break;
+        }
+        let until = flights[order[next]].at_step;
+        // Step to the next snapshot or gain change, whichever comes first.
+        let boundary = (step / hold_steps + 1) * hold_steps;
+        let to = until.min(boundary);
+        sim.step(to - step);
+        step = to;
+        if step == boundary {
+            for (f, fl) in flights.iter_mut().enumerate() {
+                let g = Gains::from_array(std::array::from_fn(|k| {
+                    uniform(&mut fl.rng, cfg.gain_bounds[k])
+                }));
+                sim.set_gains(f, &g);
+            }
+        }
+    }
+    let by_state: std::collections::HashMap<u64, (u64, VehicleState)> = flights
+        .iter()
+        .zip(reached)
+        .filter_map(|(fl, st)| st.map(|st| (fl.state_index, (fl.at_step, st))))
+        .collect();
+    for (j, s) in inits.iter_mut().enumerate() {
+        let i = first + j as u64;
+        if let Some((at_step, st)) = by_state.get(&(i / cfg.gains_per_state)) {
+            s.setup.state = *st;
+            s.setup.t0_s = *at_step as f64 * cfg.dt_s;
+        }
+    }
+    Ok(())
+}
+
 /// Generates the samples with indices in `range`.
 pub fn generate(cfg: &DatagenConfig, range: Range<u64>) -> Result<SampleBlock, String> {
     cfg.validate()?;
@@ -374,7 +531,7 @@ pub fn generate(cfg: &DatagenConfig, range: Range<u64>) -> Result<SampleBlock, S
         .map(|&g| group_trajectory(cfg, g).map(|(kind, t)| (kind, Arc::new(t))))
         .collect::<Result<_, _>>()?;
     let first_group = groups[0];
-    let inits: Vec<SampleInit> = range
+    let mut inits: Vec<SampleInit> = range
         .clone()
         .into_par_iter()
         .map(|i| {
@@ -383,6 +540,7 @@ pub fn generate(cfg: &DatagenConfig, range: Range<u64>) -> Result<SampleBlock, S
         })
         .collect();
     let model = Model::new(cfg.vehicle.clone(), cfg.dt_s, Model::DEFAULT_SUBSTEPS)?;
+    apply_closed_loop(cfg, &model, range.start, &mut inits)?;
     let lookahead_dt = cfg.lookahead_dt_s;
     let mut out = SampleBlock::default();
     for s in &inits {
@@ -530,6 +688,82 @@ mod tests {
     }
 
     #[test]
+    fn closed_loop_states_come_from_flights_and_tile() {
+        let cfg = DatagenConfig {
+            seed: 11,
+            samples_per_trajectory: 8,
+            gains_per_state: 2,
+            closed_loop_fraction: 1.0,
+            ..Default::default()
+        };
+        let n = 96;
+        let all = generate(&cfg, 0..n).unwrap();
+        // Shards cut inside a state (odd boundary) reproduce the whole.
+        let a = generate(&cfg, 0..37).unwrap();
+        let b = generate(&cfg, 37..n).unwrap();
+        assert_eq!(&all.obs[..37], &a.obs[..]);
+        assert_eq!(&all.obs[37..], &b.obs[..]);
+        assert_eq!(&all.measures[37..], &b.measures[..]);
+        // The states are not the perturbed ones: positions leave the ±pos_offset box, and
+        // samples of one state share it.
+        let perturbed = generate(
+            &DatagenConfig {
+                closed_loop_fraction: 0.0,
+                ..cfg.clone()
+            },
+            0..n,
+        )
+        .unwrap();
+        let same = (0..n as usize)
+            .filter(|&i| all.obs[i] == perturbed.obs[i])
+            .count();
+        assert!(same < n as usize / 4, "{same} of {n} states unchanged");
+        let far = (0..n as usize)
+            .filter(|&i| {
+                all.pos_err[i]
+                    .iter()
+                    .any(|e| e.abs() > cfg.pos_offset_m as f32)
+            })
+            .count();
+        assert!(far > 0, "no closed-loop state left the perturbation box");
+        for i in (0..n as usize).step_by(2) {
+            assert_eq!(all.obs[i], all.obs[i + 1]);
+            assert_eq!(all.pos_err[i], all.pos_err[i + 1]);
+            let e = all.pos_err[i].iter().map(|v| v * v).sum::<f32>().sqrt();
+            assert!(e <= cfg.closed_loop_max_pos_err_m as f32 + 1e-4, "{e}");
+            let q = &all.obs[i][3..7];
+            assert!((q.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+        // A fraction of 0 leaves the default datasets bit for bit unchanged.
+        let cfg0 = DatagenConfig {
+            closed_loop_fraction: 0.0,
+            ..cfg.clone()
+        };
+        let def = DatagenConfig {
+            seed: 11,
+            samples_per_trajectory: 8,
+            gains_per_state: 2,
+            ..Default::default()
+        };
+        assert_eq!(
+            generate(&cfg0, 0..16).unwrap(),
+            generate(&def, 0..16).unwrap()
+        );
+        let half = generate(
+            &DatagenConfig {
+                closed_loop_fraction: 0.5,
+                ..cfg.clone()
+            },
+            0..n,
+        )
+        .unwrap();
+        let from_flights = (0..n as usize)
+            .filter(|&i| half.obs[i] != perturbed.obs[i])
+            .count();
+        assert!((16..=80).contains(&from_flights), "{from_flights}");
+    }
+
+    #[test]
     fn bad_config_is_refused() {
         let cfg = DatagenConfig {
             gain_bounds: [[1.0, 0.5]; 8],
@@ -541,5 +775,19 @@ mod tests {
             ..Default::default()
         };
         assert!(cfg.validate().unwrap_err().contains("speed_m_s"));
+        let cfg = DatagenConfig {
+            closed_loop_fraction: 1.5,
+            ..Default::default()
+        };
+        assert!(cfg.validate().unwrap_err().contains("closed_loop_fraction"));
+        let cfg = DatagenConfig {
+            closed_loop_gain_hold_s: 0.0,
+            ..Default::default()
+        };
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .contains("closed_loop_gain_hold_s")
+        );
     }
 }

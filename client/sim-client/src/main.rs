@@ -120,6 +120,10 @@ enum Cmd {
         /// Consecutive samples sharing one initial state, differing only in gains (ranking sets).
         #[arg(long)]
         gains_per_state: Option<u64>,
+        /// Fraction of sample states taken from closed-loop flights with randomly scheduled
+        /// gains instead of perturbations of the reference (0–1; see taco_sim::datagen).
+        #[arg(long)]
+        closed_loop_fraction: Option<f64>,
         /// Samples simulated at once.
         #[arg(long, default_value_t = 65_536)]
         block: u64,
@@ -524,6 +528,7 @@ fn main() -> Result<()> {
             speed,
             samples_per_trajectory,
             gains_per_state,
+            closed_loop_fraction,
             block,
         } => {
             let mut cfg = match config {
@@ -544,6 +549,9 @@ fn main() -> Result<()> {
             }
             if let Some(k) = samples_per_trajectory {
                 cfg.samples_per_trajectory = k;
+            }
+            if let Some(f) = closed_loop_fraction {
+                cfg.closed_loop_fraction = f;
             }
             if let Some(k) = gains_per_state {
                 cfg.gains_per_state = k;

@@ -297,6 +297,63 @@ fn datagen_shards_concatenate_to_one_run() {
         whole.to_str().unwrap(),
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("lo <= hi"));
+    let o = taco_sim(&[
+        "datagen",
+        "--samples",
+        "10",
+        "--closed-loop-fraction",
+        "1.5",
+        "--out",
+        whole.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("closed_loop_fraction")
+    );
+}
+
+#[test]
+fn datagen_closed_loop_states_are_recorded_and_sharded() {
+    let args = |out: &Path, shard: &str| {
+        taco_sim(&[
+            "datagen",
+            "--samples",
+            "120",
+            "--seed",
+            "7",
+            "--closed-loop-fraction",
+            "0.5",
+            "--shard",
+            shard,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let whole = tmp("ds_cl_whole");
+    let o = args(&whole, "0/1");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(whole.join("manifest.json")).unwrap())
+            .unwrap();
+    assert_eq!(manifest["config"]["closed_loop_fraction"], 0.5);
+    let part = tmp("ds_cl_part");
+    let o = args(&part, "1/2");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, all) = read_npy_f32(&whole.join("obs.npy"));
+    let (_, second) = read_npy_f32(&part.join("obs.npy"));
+    assert_eq!(&all[all.len() / 2..], &second[..]);
+    // Without the flag the same seed gives other (perturbed) states.
+    let plain = tmp("ds_cl_plain");
+    let o = taco_sim(&[
+        "datagen",
+        "--samples",
+        "120",
+        "--seed",
+        "7",
+        "--out",
+        plain.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    assert_ne!(all, read_npy_f32(&plain.join("obs.npy")).1);
 }
 
 #[test]
