@@ -1,5 +1,5 @@
 """PyTorch baseline for the OptimizeGains search: latency of the same batched random search
-(server/tuner/src/lib.rs `search`) written in idiomatic PyTorch, on this machine's CPU.
+(server/taco-tuner/src/lib.rs `search`) written in idiomatic PyTorch, on this machine's CPU.
 
 What it measures, for each torch thread count (``torch.set_num_threads``):
 
@@ -80,7 +80,7 @@ MODELS = os.path.dirname(HERE)
 # --------------------------------------------------------------------------------------------
 
 class TorchSearch:
-    """Batched random search over the gains, as server/tuner `search`, in torch ops."""
+    """Batched random search over the gains, as server/taco-tuner `search`, in torch ops."""
 
     def __init__(self, model: TacoMLP, bounds: np.ndarray, n_uniform: int, n_perturb: int,
                  iterations: int, perturbation_std: float, seed: int = 0):

@@ -16,7 +16,11 @@ import numpy as np
 
 DATASET_FORMAT = "taco-dataset/1"
 
-GAIN_NAMES = ["kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "kR", "kOmega"]
+# taco_core::GAIN_NAMES (the Rust crate is the definition: taco-model refuses a model whose
+# input_layout differs, and datasets record these names in their manifest).
+GAIN_NAMES = ["kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "k_r", "k_omega"]
+# How datasets written before the names were unified (issue #12) spell the gains.
+LEGACY_GAIN_NAMES = ["kp_x", "kp_y", "kp_z", "kv_x", "kv_y", "kv_z", "kR", "kOmega"]
 OBS_NAMES = [
     "vx_world_m_s", "vy_world_m_s", "vz_world_m_s",
     "qx", "qy", "qz", "qw",
@@ -102,7 +106,7 @@ def read_manifest(path: str) -> dict:
     layout = manifest.get("feature_layout", {})
     for key, expected in [("gains", GAIN_NAMES), ("obs", OBS_NAMES),
                           ("pos_err", POS_ERR_NAMES), ("measures", MEASURE_NAMES)]:
-        if layout.get(key) != expected:
+        if layout.get(key) != expected and not (key == "gains" and layout.get(key) == LEGACY_GAIN_NAMES):
             raise DatasetError(
                 f"{mpath}: feature_layout.{key} is {layout.get(key)!r}, expected {expected!r}")
     if not str(layout.get("lookahead", "")).startswith(f"[{LOOKAHEAD_POINTS}, 3]"):

@@ -102,4 +102,6 @@ def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
         "spearman_p10": float(np.percentile(rho, 10)),
         "top1_true_percentile_mean": float(top1.mean()),
         "top1_true_percentile_median": float(np.median(top1)),
+        # Share of states whose predicted-best candidate is in the true best 10 %.
+        "top1_in_true_top10": float((top1 <= 0.1).mean()),
     }

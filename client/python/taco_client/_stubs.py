@@ -11,7 +11,7 @@ except ModuleNotFoundError as e:  # only a missing stub; other errors (versions)
         raise
     raise ImportError(
         "taco_client: the taco.v1 gRPC stubs are not generated. Run "
-        "`python -m taco_client.generate` (needs the repository's proto/proto/taco/v1/taco.proto, "
+        "`python -m taco_client.generate` (needs the repository's proto/taco-proto/proto/taco/v1/taco.proto, "
         "or --proto-root DIR)."
     ) from e
 

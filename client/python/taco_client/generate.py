@@ -1,7 +1,7 @@
 """Generates the taco.v1 stubs with grpcio-tools: ``python -m taco_client.generate``.
 
 The stubs (``taco_pb2.py``, ``taco_pb2.pyi``, ``taco_pb2_grpc.py``) are written to
-``taco_client/_generated/`` from ``proto/proto/taco/v1/taco.proto`` of the repository (or the
+``taco_client/_generated/`` from ``proto/taco-proto/proto/taco/v1/taco.proto`` of the repository (or the
 ``--proto-root`` / ``TACO_PROTO_ROOT`` directory that holds ``taco/v1/taco.proto``). They are
 build outputs, never committed. Generation is skipped when a stamp shows the stubs were made
 from the same proto by the same grpcio-tools; ``--force`` regenerates anyway.
@@ -23,12 +23,12 @@ _STAMP = "STAMP"
 
 
 def default_proto_root() -> Path:
-    """``$TACO_PROTO_ROOT``, else ``proto/proto`` of the repository this package sits in."""
+    """``$TACO_PROTO_ROOT``, else ``proto/taco-proto/proto`` of the repository this package sits in."""
     env = os.environ.get("TACO_PROTO_ROOT")
     if env:
         return Path(env)
     # taco_client/ -> client/python/ -> client/ -> repository root
-    return Path(__file__).resolve().parents[3] / "proto" / "proto"
+    return Path(__file__).resolve().parents[3] / "proto" / "taco-proto" / "proto"
 
 
 def _stamp(proto: Path) -> str:

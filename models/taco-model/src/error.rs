@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::metadata::ModelKind;
+use taco_core::{FieldError, ModelKind};
 
 /// A problem with a model's metadata (`X.json`): the model is refused at load time.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -25,8 +25,8 @@ pub enum MetadataError {
     InputLayout { kind: ModelKind, detail: String },
     #[error("field `output_names`: {detail}")]
     OutputNames { detail: String },
-    #[error("field `output_units`: expected 8 entries, found {found}")]
-    OutputUnits { found: usize },
+    #[error("field `output_units`: {detail}")]
+    OutputUnits { detail: String },
     #[error("field `gain_bounds`: {detail}")]
     GainBounds { detail: String },
     #[error("field `default_cost_weights`: {detail}")]
@@ -74,7 +74,7 @@ pub enum InputError {
     NonFinite {
         row: usize,
         column: usize,
-        feature: &'static str,
+        feature: String,
         value: f32,
     },
     #[error("an input batch for the {found:?} model was given to the {expected:?} model")]
@@ -110,12 +110,8 @@ pub enum ModelError {
     },
     /// The metadata is not valid JSON or lacks a field / has a field of the wrong type;
     /// `field` is the JSON path of the offending value (e.g. `gain_bounds[2][0]`).
-    #[error("parsing {path}: field `{field}`: {message}")]
-    Json {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
+    #[error("parsing {path}: field `{}`: {}", .error.field, .error.msg)]
+    Json { path: PathBuf, error: FieldError },
     #[error("model metadata {path} refused: {source}")]
     Metadata {
         path: PathBuf,

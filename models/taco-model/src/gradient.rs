@@ -20,19 +20,19 @@ use std::path::{Path, PathBuf};
 use ort::session::Session;
 use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 
-use crate::contract::{
-    GRAD_COST_NAME, GRAD_DX_NAME, GRAD_WEIGHTS_NAME, INPUT_NAME, NUM_OUTPUTS, OUTPUT_NAME,
-    OUTPUT_NAMES,
-};
+use crate::contract::{GRAD_COST_NAME, GRAD_DX_NAME, GRAD_WEIGHTS_NAME, INPUT_NAME, OUTPUT_NAME};
 use crate::error::{InputError, ModelError, Result};
-use crate::metadata::{ModelKind, ModelMetadata};
+use taco_core::ModelKind;
+use taco_core::{MEASURE_NAMES, NUM_MEASURES};
+
+use crate::metadata::ModelMetadata;
 use crate::predictor::{Predictor, PredictorConfig, check_rows, describe};
 
 /// The result of [`CostGradient::cost_grad`] for `rows` input rows.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CostGrad {
     /// Predicted measures c per row (equal to [`Predictor::predict`] up to float rounding).
-    pub c: Vec<[f32; NUM_OUTPUTS]>,
+    pub c: Vec<[f32; NUM_MEASURES]>,
     /// J = Σₖ wₖ cₖ per row.
     pub cost: Vec<f32>,
     /// ∂J/∂x, row-major `rows` × D (layout of [`ModelKind::input_layout`]).
@@ -168,7 +168,7 @@ impl CostGradient {
         let env = crate::runtime::environment(config.dylib_path.as_deref())?;
         let session = Predictor::session(&env, &config, &grad_path)?;
         let d = metadata.input_dim as i64;
-        let n = NUM_OUTPUTS as i64;
+        let n = NUM_MEASURES as i64;
         check_signature(
             &grad_path,
             "gradient graph inputs",
@@ -225,7 +225,7 @@ impl CostGradient {
     /// same checks as [`Predictor::check_input`] on `x`, then the length and finiteness of `w`.
     pub fn check_input(&self, x: &[f32], w: &[f32], rows: usize) -> Result<(), InputError> {
         check_rows(self.kind, self.config.max_batch, x, rows)?;
-        let expected = rows.saturating_mul(NUM_OUTPUTS);
+        let expected = rows.saturating_mul(NUM_MEASURES);
         if w.len() != expected {
             return Err(InputError::WeightsLength {
                 rows,
@@ -235,9 +235,9 @@ impl CostGradient {
         }
         if let Some(i) = w.iter().position(|v| !v.is_finite()) {
             return Err(InputError::NonFiniteWeight {
-                row: i / NUM_OUTPUTS,
-                column: i % NUM_OUTPUTS,
-                measure: OUTPUT_NAMES[i % NUM_OUTPUTS],
+                row: i / NUM_MEASURES,
+                column: i % NUM_MEASURES,
+                measure: MEASURE_NAMES[i % NUM_MEASURES],
                 value: w[i],
             });
         }
@@ -260,7 +260,7 @@ impl CostGradient {
         }
         let tx = TensorRef::from_array_view(([rows, d], x))
             .map_err(|e| ModelError::ort("creating the input tensor", e))?;
-        let tw = TensorRef::from_array_view(([rows, NUM_OUTPUTS], w))
+        let tw = TensorRef::from_array_view(([rows, NUM_MEASURES], w))
             .map_err(|e| ModelError::ort("creating the weight tensor", e))?;
         let outputs = self
             .session
@@ -290,12 +290,12 @@ impl CostGradient {
             Ok(data.to_vec())
         };
         let r = rows as i64;
-        let c = extract(OUTPUT_NAME, &[r, NUM_OUTPUTS as i64])?;
+        let c = extract(OUTPUT_NAME, &[r, NUM_MEASURES as i64])?;
         let cost = extract(GRAD_COST_NAME, &[r])?;
         let dcost_dx = extract(GRAD_DX_NAME, &[r, d as i64])?;
         Ok(CostGrad {
-            c: c.chunks_exact(NUM_OUTPUTS)
-                .map(|c| c.try_into().expect("chunks of NUM_OUTPUTS"))
+            c: c.chunks_exact(NUM_MEASURES)
+                .map(|c| c.try_into().expect("chunks of NUM_MEASURES"))
                 .collect(),
             cost,
             dcost_dx,
@@ -308,7 +308,7 @@ impl CostGradient {
     pub fn cost_grad_shared(
         &mut self,
         x: &[f32],
-        weights: &[f64; NUM_OUTPUTS],
+        weights: &[f64; NUM_MEASURES],
         rows: usize,
     ) -> Result<CostGrad> {
         if rows > self.config.max_batch {
@@ -318,12 +318,12 @@ impl CostGradient {
             }
             .into());
         }
-        let row: [f32; NUM_OUTPUTS] = std::array::from_fn(|k| weights[k] as f32);
+        let row: [f32; NUM_MEASURES] = std::array::from_fn(|k| weights[k] as f32);
         let w: Vec<f32> = row
             .iter()
             .copied()
             .cycle()
-            .take(rows * NUM_OUTPUTS)
+            .take(rows * NUM_MEASURES)
             .collect();
         self.cost_grad(x, &w, rows)
     }

@@ -1,10 +1,11 @@
 //! Building model input rows from domain values, so that callers never index features by hand.
 
-use crate::contract::{FULL_INPUT_DIM, LOOKAHEAD_POINTS, NOTRAJ_INPUT_DIM, NUM_GAINS, OBS_DIM};
 use crate::error::InputError;
-use crate::metadata::ModelKind;
+use taco_core::ModelKind;
+use taco_core::NUM_GAINS;
+use taco_core::layout::{FULL_INPUT_DIM, LOOKAHEAD_POINTS, NOTRAJ_INPUT_DIM, OBS_DIM};
 
-/// Gains g = [kp_x, kp_y, kp_z, kv_x, kv_y, kv_z, kR, kOmega].
+/// Gains g in gain order ([`taco_core::GAIN_NAMES`]).
 pub type Gains = [f64; NUM_GAINS];
 /// Observation o = [vx, vy, vz (world, m/s), qx, qy, qz, qw (world_from_body), wx, wy, wz (body, rad/s)].
 pub type Obs = [f64; OBS_DIM];
@@ -162,7 +163,6 @@ impl InputBatch {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::contract::{FULL_INPUT_LAYOUT, NOTRAJ_INPUT_LAYOUT};
 
     fn gains() -> Gains {
         std::array::from_fn(|i| 1.0 + i as f64)
@@ -175,9 +175,10 @@ mod tests {
     fn full_row_puts_each_value_under_its_name() {
         let la: Lookahead = std::array::from_fn(|k| [k as f64, 0.5 + k as f64, -(k as f64)]);
         let row = full_row(&gains(), &obs(), &la);
-        let at = |name: &str| row[FULL_INPUT_LAYOUT.iter().position(|n| *n == name).unwrap()];
+        let layout = ModelKind::Full.input_layout();
+        let at = |name: &str| row[layout.iter().position(|n| n == name).unwrap()];
         assert_eq!(at("kp_x"), 1.0);
-        assert_eq!(at("kOmega"), 8.0);
+        assert_eq!(at("k_omega"), 8.0);
         assert_eq!(at("vx_world_m_s"), 100.0);
         assert_eq!(at("qw"), 106.0);
         assert_eq!(at("wz_body_rad_s"), 109.0);
@@ -189,8 +190,9 @@ mod tests {
     #[test]
     fn notraj_row_and_batches() {
         let row = notraj_row(&gains(), &obs(), &[0.1, 0.2, 0.3]);
-        let at = |name: &str| row[NOTRAJ_INPUT_LAYOUT.iter().position(|n| *n == name).unwrap()];
-        assert_eq!(at("kR"), 7.0);
+        let layout = ModelKind::NoTraj.input_layout();
+        let at = |name: &str| row[layout.iter().position(|n| n == name).unwrap()];
+        assert_eq!(at("k_r"), 7.0);
         assert_eq!(at("qx"), 103.0);
         assert_eq!(at("ey_world_m"), 0.2f32);
 

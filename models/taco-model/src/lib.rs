@@ -13,7 +13,8 @@
 //! returns c, J = wᵀc and ∂J/∂x per row (see [`gradient`]).
 //!
 //! ```no_run
-//! use taco_model::{Context, Predictor, cost};
+//! use taco_core::cost;
+//! use taco_model::{Context, Predictor};
 //!
 //! let mut p = Predictor::load("models/full.json")?;
 //! let ctx = Context::Full { obs: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], lookahead: [[0.0; 3]; 21] };
@@ -26,22 +27,23 @@
 //!
 //! Building rows and costs needs no runtime:
 //! ```
-//! use taco_model::{FULL_INPUT_LAYOUT, cost, full_row};
+//! use taco_core::{ModelKind, cost};
+//! use taco_model::full_row;
 //!
 //! let gains = [4.0, 4.0, 8.0, 3.0, 3.0, 5.0, 400.0, 45.0];
 //! let obs = [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
 //! let lookahead: [[f64; 3]; 21] = std::array::from_fn(|k| [0.05 * k as f64, 0.0, 0.0]);
 //! let row = full_row(&gains, &obs, &lookahead);
 //! assert_eq!(row.len(), 81);
-//! assert_eq!(FULL_INPUT_LAYOUT[18..21], ["tau0_x", "tau0_y", "tau0_z"]);
-//! assert_eq!(row[FULL_INPUT_LAYOUT.iter().position(|n| *n == "tau20_x").unwrap()], 1.0);
+//! let layout = ModelKind::Full.input_layout();
+//! assert_eq!(layout[18..21], ["tau0_x", "tau0_y", "tau0_z"]);
+//! assert_eq!(row[layout.iter().position(|n| n == "tau20_x").unwrap()], 1.0);
 //! assert_eq!(cost(&[1.0; 8], &[0.5; 8]), 4.0);
 //! ```
 
 pub use ndarray;
 
 pub mod contract;
-pub mod cost;
 pub mod error;
 pub mod gradient;
 pub mod input;
@@ -49,13 +51,8 @@ pub mod metadata;
 pub mod predictor;
 pub mod runtime;
 
-pub use contract::{
-    FULL_INPUT_DIM, FULL_INPUT_LAYOUT, NOTRAJ_INPUT_DIM, NOTRAJ_INPUT_LAYOUT, NUM_OUTPUTS,
-    OUTPUT_NAMES,
-};
-pub use cost::{cost, costs};
 pub use error::{InputError, MetadataError, ModelError, Result};
 pub use gradient::{CostGrad, CostGradient};
 pub use input::{Context, Gains, InputBatch, Lookahead, Obs, full_row, notraj_row};
-pub use metadata::{ModelKind, ModelMetadata};
+pub use metadata::ModelMetadata;
 pub use predictor::{Predictor, PredictorConfig};

@@ -4,53 +4,15 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::contract::{
-    DT_S, FORMAT, FULL_INPUT_LAYOUT, HORIZON_STEPS, INPUT_NAME, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS,
-    NOTRAJ_INPUT_LAYOUT, NUM_GAINS, NUM_OUTPUTS, OUTPUT_NAME, OUTPUT_NAMES, QUATERNION_ORDER,
+use taco_core::layout::{
+    CONTROL_DT_S, HORIZON_STEPS, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, QUATERNION_ORDER,
 };
+use taco_core::{
+    FieldError, GainBounds, MEASURE_NAMES, MEASURE_UNITS, ModelKind, NUM_GAINS, NUM_MEASURES,
+};
+
+use crate::contract::{FORMAT, INPUT_NAME, OUTPUT_NAME};
 use crate::error::{MetadataError, ModelError, Result};
-
-/// Which predictor a model is: with the trajectory lookahead τ̄ or with the position error only.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ModelKind {
-    /// F̂(g, o, τ̄): 81 inputs.
-    Full,
-    /// F̂(g, o, e): 21 inputs (τ̄ replaced by the current position error).
-    NoTraj,
-}
-
-impl ModelKind {
-    /// The metadata `name` of this kind.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Full => "full",
-            Self::NoTraj => "notraj",
-        }
-    }
-
-    /// Parses a metadata `name`.
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "full" => Some(Self::Full),
-            "notraj" => Some(Self::NoTraj),
-            _ => None,
-        }
-    }
-
-    /// The expected input layout (feature names, in order).
-    pub fn input_layout(self) -> &'static [&'static str] {
-        match self {
-            Self::Full => &FULL_INPUT_LAYOUT,
-            Self::NoTraj => &NOTRAJ_INPUT_LAYOUT,
-        }
-    }
-
-    /// Input width D.
-    pub fn input_dim(self) -> usize {
-        self.input_layout().len()
-    }
-}
 
 /// The metadata file of a model. Unknown extra keys are kept in `extra`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,7 +32,7 @@ pub struct ModelMetadata {
     pub input_layout: Vec<String>,
     pub output_names: Vec<String>,
     pub output_units: Vec<String>,
-    /// [lo, hi] per gain, in the order of [`GAIN_NAMES`](crate::contract::GAIN_NAMES).
+    /// [lo, hi] per gain, in the order of [`GAIN_NAMES`](taco_core::GAIN_NAMES).
     pub gain_bounds: Vec<[f64; 2]>,
     pub default_cost_weights: Vec<f64>,
     pub horizon_steps: u32,
@@ -102,7 +64,7 @@ fn mismatch(field: &'static str, expected: impl ToString, found: impl ToString) 
 }
 
 /// First difference between two name lists, in words.
-fn names_diff(expected: &[&str], found: &[String]) -> Option<String> {
+fn names_diff<S: AsRef<str>>(expected: &[S], found: &[String]) -> Option<String> {
     if found.len() != expected.len() {
         return Some(format!(
             "expected {} names, found {}",
@@ -113,8 +75,14 @@ fn names_diff(expected: &[&str], found: &[String]) -> Option<String> {
     expected
         .iter()
         .zip(found)
-        .position(|(e, f)| e != f)
-        .map(|i| format!("entry {i} is {:?}, expected {:?}", found[i], expected[i]))
+        .position(|(e, f)| e.as_ref() != f)
+        .map(|i| {
+            format!(
+                "entry {i} is {:?}, expected {:?}",
+                found[i],
+                expected[i].as_ref()
+            )
+        })
 }
 
 impl ModelMetadata {
@@ -126,8 +94,7 @@ impl ModelMetadata {
             let field = e.path().to_string();
             ModelError::Json {
                 path: path.to_path_buf(),
-                field,
-                message: e.into_inner().to_string(),
+                error: FieldError::new(field, e.into_inner().to_string()),
             }
         })
     }
@@ -195,22 +162,20 @@ impl ModelMetadata {
         if self.input_dim != layout.len() {
             return Err(mismatch("input_dim", layout.len(), self.input_dim));
         }
-        if let Some(detail) = names_diff(layout, &self.input_layout) {
+        if let Some(detail) = names_diff(&layout, &self.input_layout) {
             return Err(MetadataError::InputLayout { kind, detail });
         }
-        if let Some(detail) = names_diff(&OUTPUT_NAMES, &self.output_names) {
+        if let Some(detail) = names_diff(&MEASURE_NAMES, &self.output_names) {
             return Err(MetadataError::OutputNames { detail });
         }
-        if self.output_units.len() != NUM_OUTPUTS {
-            return Err(MetadataError::OutputUnits {
-                found: self.output_units.len(),
-            });
+        if let Some(detail) = names_diff(&MEASURE_UNITS, &self.output_units) {
+            return Err(MetadataError::OutputUnits { detail });
         }
         if self.horizon_steps != HORIZON_STEPS {
             return Err(mismatch("horizon_steps", HORIZON_STEPS, self.horizon_steps));
         }
-        if !close(self.dt_s, DT_S) {
-            return Err(mismatch("dt_s", DT_S, self.dt_s));
+        if !close(self.dt_s, CONTROL_DT_S) {
+            return Err(mismatch("dt_s", CONTROL_DT_S, self.dt_s));
         }
         if self.lookahead_points != LOOKAHEAD_POINTS {
             return Err(mismatch(
@@ -242,7 +207,7 @@ impl ModelMetadata {
             });
         }
         for (i, [lo, hi]) in self.gain_bounds.iter().copied().enumerate() {
-            let gain = crate::contract::GAIN_NAMES[i];
+            let gain = taco_core::GAIN_NAMES[i];
             if !lo.is_finite() || !hi.is_finite() {
                 return Err(MetadataError::GainBounds {
                     detail: format!("entry {i} ({gain}) is not finite: [{lo}, {hi}]"),
@@ -254,10 +219,10 @@ impl ModelMetadata {
                 });
             }
         }
-        if self.default_cost_weights.len() != NUM_OUTPUTS {
+        if self.default_cost_weights.len() != NUM_MEASURES {
             return Err(MetadataError::CostWeights {
                 detail: format!(
-                    "expected {NUM_OUTPUTS} weights, found {}",
+                    "expected {NUM_MEASURES} weights, found {}",
                     self.default_cost_weights.len()
                 ),
             });
@@ -270,23 +235,20 @@ impl ModelMetadata {
             return Err(MetadataError::CostWeights {
                 detail: format!(
                     "entry {i} ({}) is not finite: {}",
-                    OUTPUT_NAMES[i], self.default_cost_weights[i]
+                    MEASURE_NAMES[i], self.default_cost_weights[i]
                 ),
             });
         }
         Ok(kind)
     }
 
-    /// Gain bounds as `(lo, hi)` pairs (valid metadata has exactly 8).
-    pub fn gain_bounds_array(&self) -> [(f64, f64); NUM_GAINS] {
-        std::array::from_fn(|i| {
-            let [lo, hi] = self.gain_bounds[i];
-            (lo, hi)
-        })
+    /// The gain box (valid metadata has exactly 8 pairs).
+    pub fn gain_box(&self) -> GainBounds {
+        GainBounds(std::array::from_fn(|i| self.gain_bounds[i]))
     }
 
     /// Default cost weights w (valid metadata has exactly 8).
-    pub fn default_weights(&self) -> [f64; NUM_OUTPUTS] {
+    pub fn default_weights(&self) -> [f64; NUM_MEASURES] {
         std::array::from_fn(|i| self.default_cost_weights[i])
     }
 

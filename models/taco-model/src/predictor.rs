@@ -6,11 +6,13 @@ use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 
-use crate::contract::NUM_OUTPUTS;
 use crate::error::{InputError, ModelError, Result};
 use crate::gradient::CostGradient;
 use crate::input::{Context, Gains, InputBatch};
-use crate::metadata::{ModelKind, ModelMetadata};
+use taco_core::ModelKind;
+use taco_core::{GainBounds, NUM_MEASURES};
+
+use crate::metadata::ModelMetadata;
 
 /// Session settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -96,7 +98,7 @@ pub(crate) fn check_rows(
         return Err(InputError::NonFinite {
             row: i / d,
             column: i % d,
-            feature: kind.input_layout()[i % d],
+            feature: kind.input_layout().swap_remove(i % d),
             value: x[i],
         });
     }
@@ -216,7 +218,7 @@ impl Predictor {
             "output",
             session.outputs(),
             &metadata.output_name,
-            NUM_OUTPUTS,
+            NUM_MEASURES,
             true,
         )?;
         Ok(Self {
@@ -275,13 +277,13 @@ impl Predictor {
     }
 
     /// The metadata's default cost weights w.
-    pub fn default_weights(&self) -> [f64; NUM_OUTPUTS] {
+    pub fn default_weights(&self) -> [f64; NUM_MEASURES] {
         self.metadata.default_weights()
     }
 
     /// The metadata's gain bounds.
-    pub fn gain_bounds(&self) -> [(f64, f64); 8] {
-        self.metadata.gain_bounds_array()
+    pub fn gain_bounds(&self) -> GainBounds {
+        self.metadata.gain_box()
     }
 
     /// Checks `x` (row-major, `rows` × D) without running the model.
@@ -306,10 +308,34 @@ impl Predictor {
         )
     }
 
+    /// [`predict`](Self::predict) for any number of rows: runs them in chunks of `max_batch`
+    /// (the rows' results do not depend on the chunking).
+    pub fn predict_chunked(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_MEASURES]>> {
+        let max = self.config.max_batch;
+        if rows <= max {
+            return self.predict(x, rows);
+        }
+        let d = self.input_dim();
+        if x.len() != rows.saturating_mul(d) {
+            return Err(InputError::Length {
+                rows,
+                input_dim: d,
+                expected: rows.saturating_mul(d),
+                found: x.len(),
+            }
+            .into());
+        }
+        let mut out = Vec::with_capacity(rows);
+        for chunk in x.chunks(max * d) {
+            out.extend(self.predict(chunk, chunk.len() / d)?);
+        }
+        Ok(out)
+    }
+
     /// Predicts c for `rows` input rows (row-major `x`, length rows × D, layout
     /// [`ModelKind::input_layout`]). Refuses wrong lengths, non-finite inputs and more than
     /// `max_batch` rows; also refuses non-finite outputs.
-    pub fn predict(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_OUTPUTS]>> {
+    pub fn predict(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_MEASURES]>> {
         self.check_input(x, rows)?;
         if rows == 0 {
             return Ok(Vec::new());
@@ -328,23 +354,23 @@ impl Predictor {
         let (shape, data) = value
             .try_extract_tensor::<f32>()
             .map_err(|e| ModelError::ort("reading the output tensor", e))?;
-        if **shape != [rows as i64, NUM_OUTPUTS as i64] {
+        if **shape != [rows as i64, NUM_MEASURES as i64] {
             return Err(ModelError::Output(format!(
-                "shape {shape}, expected [{rows}, {NUM_OUTPUTS}]"
+                "shape {shape}, expected [{rows}, {NUM_MEASURES}]"
             )));
         }
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
             return Err(ModelError::Output(format!(
                 "row {}, measure {} ({}) is not finite: {}",
-                i / NUM_OUTPUTS,
-                i % NUM_OUTPUTS,
-                crate::contract::OUTPUT_NAMES[i % NUM_OUTPUTS],
+                i / NUM_MEASURES,
+                i % NUM_MEASURES,
+                taco_core::MEASURE_NAMES[i % NUM_MEASURES],
                 data[i]
             )));
         }
         Ok(data
-            .chunks_exact(NUM_OUTPUTS)
-            .map(|c| c.try_into().expect("chunks of NUM_OUTPUTS"))
+            .chunks_exact(NUM_MEASURES)
+            .map(|c| c.try_into().expect("chunks of NUM_MEASURES"))
             .collect())
     }
 
@@ -367,18 +393,18 @@ impl Predictor {
         let flat = x.as_slice().expect("standard layout is contiguous");
         let c = self.predict(flat, rows)?;
         Ok(
-            ndarray::Array2::from_shape_vec((rows, NUM_OUTPUTS), c.into_flattened())
+            ndarray::Array2::from_shape_vec((rows, NUM_MEASURES), c.into_flattened())
                 .expect("rows × 8 values"),
         )
     }
 
     /// Predicts one row.
-    pub fn predict_one(&mut self, row: &[f32]) -> Result<[f32; NUM_OUTPUTS]> {
+    pub fn predict_one(&mut self, row: &[f32]) -> Result<[f32; NUM_MEASURES]> {
         Ok(self.predict(row, 1)?[0])
     }
 
     /// Predicts a batch built with [`InputBatch`] (its kind must be this model's).
-    pub fn predict_batch(&mut self, batch: &InputBatch) -> Result<Vec<[f32; NUM_OUTPUTS]>> {
+    pub fn predict_batch(&mut self, batch: &InputBatch) -> Result<Vec<[f32; NUM_MEASURES]>> {
         if batch.kind() != self.kind {
             return Err(InputError::WrongKind {
                 expected: self.kind,
@@ -394,7 +420,7 @@ impl Predictor {
         &mut self,
         ctx: &Context,
         gains: &[Gains],
-    ) -> Result<Vec<[f32; NUM_OUTPUTS]>> {
+    ) -> Result<Vec<[f32; NUM_MEASURES]>> {
         let mut batch = InputBatch::with_capacity(self.kind, gains.len());
         batch.push_gains(gains, ctx).map_err(|e| match e {
             InputError::WrongKind { found, .. } => InputError::WrongKind {

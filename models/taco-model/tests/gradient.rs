@@ -5,9 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
-use taco_model::{
-    CostGrad, CostGradient, InputError, ModelError, NUM_OUTPUTS, Predictor, PredictorConfig,
-};
+use taco_core::NUM_MEASURES;
+use taco_model::{CostGrad, CostGradient, InputError, ModelError, Predictor, PredictorConfig};
 
 mod common;
 
@@ -74,7 +73,7 @@ fn check_grad_parity(g: &mut CostGradient, fix: &common::GradParity, what: &str)
     assert_eq!(out.dcost_dx.len(), rows * d);
     let mut worst = [0.0f64; 3];
     for i in 0..rows {
-        for k in 0..NUM_OUTPUTS {
+        for k in 0..NUM_MEASURES {
             let e = scaled(out.c[i][k], fix.c[i][k]);
             assert!(
                 e <= C_TOL,
@@ -101,7 +100,7 @@ fn check_grad_parity(g: &mut CostGradient, fix: &common::GradParity, what: &str)
                 e <= GRAD_TOL,
                 "{what}: row {i}, dcost_dx[{j}] ({}): ort {got} vs autograd {want} \
                  (error / (1 + max|g|) = {e:.2e} > {GRAD_TOL:.0e})",
-                taco_model::FULL_INPUT_LAYOUT[j]
+                taco_core::ModelKind::Full.input_layout()[j]
             );
             worst[2] = worst[2].max(e);
         }
@@ -145,9 +144,9 @@ fn finite_differences(p: &mut Predictor, x: &[f32], w: &[f32], cols: &[usize]) -
         }
     }
     let c = p.predict(&batch, batch.len() / d).expect("forward predict");
-    let j_of = |c: &[f32; NUM_OUTPUTS], i: usize| -> f64 {
-        (0..NUM_OUTPUTS)
-            .map(|k| f64::from(w[i * NUM_OUTPUTS + k]) * f64::from(c[k]))
+    let j_of = |c: &[f32; NUM_MEASURES], i: usize| -> f64 {
+        (0..NUM_MEASURES)
+            .map(|k| f64::from(w[i * NUM_MEASURES + k]) * f64::from(c[k]))
             .sum()
     };
     (0..rows)
@@ -226,7 +225,7 @@ fn check_against_finite_differences(json: &Path, fix: &common::GradParity, what:
             if (f - a).abs() > 0.02 * row_max + 0.02 * a.abs() {
                 bad.push(format!(
                     "row {i}, {} : fd {f:.5e} vs dcost_dx {a:.5e} (row max {row_max:.3e})",
-                    taco_model::FULL_INPUT_LAYOUT[j]
+                    taco_core::ModelKind::Full.input_layout()[j]
                 ));
             }
         }
@@ -286,7 +285,7 @@ fn check_c_matches_forward(json: &Path, fix: &common::GradParity, what: &str) {
             );
             worst = worst.max(e);
         }
-        let j = taco_model::cost(&weights, cf);
+        let j = taco_core::cost(&weights, cf);
         let e = (f64::from(out.cost[i]) - j).abs() / j.abs().max(1.0);
         assert!(
             e <= C_TOL,
@@ -315,7 +314,7 @@ fn load_routes_agree() {
     let mut b = CostGradient::load_with(tiny_json(), common::config()).unwrap();
     assert_eq!(b.grad_onnx_path(), common::fixture("tiny_full_grad.onnx"));
     assert_eq!(b.input_dim(), 81);
-    assert_eq!(b.kind(), taco_model::ModelKind::Full);
+    assert_eq!(b.kind(), taco_core::ModelKind::Full);
     assert_eq!(
         a.cost_grad(&x, &w, rows).unwrap(),
         b.cost_grad(&x, &w, rows).unwrap()
@@ -480,9 +479,9 @@ fn gradient_input_validation() {
             ModelError::Input(InputError::NonFinite {
                 row: 1,
                 column: 20,
-                feature: "tau0_z",
+                ref feature,
                 ..
-            })
+            }) if feature == "tau0_z"
         ),
         "{e}"
     );

@@ -3,7 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
-use taco_model::{MetadataError, ModelError, ModelKind, ModelMetadata, Predictor};
+use taco_core::ModelKind;
+use taco_model::{MetadataError, ModelError, ModelMetadata, Predictor};
 
 mod common;
 
@@ -40,7 +41,7 @@ fn fixtures_validate() {
         assert_eq!(m.validate(), Ok(kind));
         assert_eq!(m.input_dim, kind.input_dim());
         assert_eq!(m.default_weights().len(), 8);
-        assert_eq!(m.gain_bounds_array()[6], (200.0, 600.0));
+        assert_eq!(m.gain_box().0[6], [200.0, 600.0]);
     }
 }
 
@@ -176,7 +177,7 @@ fn bad_gain_bounds() {
     let e = m.validate().unwrap_err();
     assert_field(&e, "gain_bounds");
     assert!(
-        e.to_string().contains("kOmega") && e.to_string().contains("not finite"),
+        e.to_string().contains("k_omega") && e.to_string().contains("not finite"),
         "{e}"
     );
     m.gain_bounds[7] = [f64::NAN, 60.0];
@@ -188,7 +189,7 @@ fn bad_gain_bounds() {
     assert!(text.contains("NaN"));
     let e = ModelMetadata::from_json_str(&text, Path::new("nan.json")).unwrap_err();
     match &e {
-        ModelError::Json { field, .. } => assert!(field.starts_with("gain_bounds"), "{e}"),
+        ModelError::Json { error, .. } => assert!(error.field.starts_with("gain_bounds"), "{e}"),
         e => panic!("expected a JSON error, got {e}"),
     }
 }
@@ -210,7 +211,7 @@ fn bad_default_weights() {
     let mut v = base("full");
     v["default_cost_weights"][0] = json!("one");
     match parse(&v).unwrap_err() {
-        ModelError::Json { field, .. } => assert_eq!(field, "default_cost_weights[0]"),
+        ModelError::Json { error, .. } => assert_eq!(error.field, "default_cost_weights[0]"),
         e => panic!("expected a JSON error, got {e}"),
     }
 }
@@ -221,7 +222,7 @@ fn missing_field_is_named() {
     v.as_object_mut().unwrap().remove("horizon_steps");
     let e = parse(&v).unwrap_err();
     assert!(
-        matches!(&e, ModelError::Json { message, .. } if message.contains("horizon_steps")),
+        matches!(&e, ModelError::Json { error, .. } if error.msg.contains("horizon_steps")),
         "{e}"
     );
     let e = refusal(|v| v["onnx"] = json!(""));
@@ -250,7 +251,7 @@ fn optional_grad_onnx() {
     v["grad_onnx"] = json!(3);
     let e = parse(&v).unwrap_err();
     assert!(
-        matches!(&e, ModelError::Json { field, .. } if field == "grad_onnx"),
+        matches!(&e, ModelError::Json { error, .. } if error.field == "grad_onnx"),
         "{e}"
     );
 }

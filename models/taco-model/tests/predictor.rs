@@ -4,9 +4,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use serde_json::{Value, json};
+use taco_core::ModelKind;
 use taco_model::{
-    Context, InputBatch, InputError, ModelError, ModelKind, Predictor, PredictorConfig, full_row,
-    notraj_row,
+    Context, InputBatch, InputError, ModelError, Predictor, PredictorConfig, full_row, notraj_row,
 };
 
 mod common;
@@ -81,7 +81,7 @@ fn batching_and_builders_agree() {
         p.predict_batch(&b),
         Err(ModelError::Input(InputError::WrongKind { .. }))
     ));
-    let cost = taco_model::cost(&p.default_weights(), &one);
+    let cost = taco_core::cost(&p.default_weights(), &one);
     assert!(cost.is_finite());
 }
 
@@ -125,9 +125,9 @@ fn input_validation() {
             ModelError::Input(InputError::NonFinite {
                 row: 1,
                 column: 14,
-                feature: "qw",
+                feature,
                 ..
-            })
+            }) if feature == "qw"
         ),
         "{e}"
     );
@@ -139,9 +139,9 @@ fn input_validation() {
         ModelError::Input(InputError::NonFinite {
             row: 0,
             column: 80,
-            feature: "tau20_z",
+            ref feature,
             ..
-        })
+        }) if feature == "tau20_z"
     ));
 
     // More rows than max_batch.

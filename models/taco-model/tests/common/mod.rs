@@ -113,7 +113,7 @@ pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
             assert!(
                 err <= PARITY_TOL,
                 "{what}: row {i}, output {k} ({}): ort {g} vs torch {w} (scaled error {err:.2e} > {PARITY_TOL:.0e})",
-                taco_model::OUTPUT_NAMES[k]
+                taco_core::MEASURE_NAMES[k]
             );
             worst = worst.max(err);
         }

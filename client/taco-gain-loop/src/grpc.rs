@@ -1,0 +1,415 @@
+//! The gRPC tuner adapter: `taco.v1.GainTuner/OptimizeGains` over a lazily connected tonic
+//! channel (tonic reconnects on the next call after a failure; the scheduler's backoff decides
+//! when that call happens), one vehicle per request, a deadline per request.
+
+use std::net::IpAddr;
+use std::time::{Duration, Instant};
+
+use taco_core::Gains;
+use taco_core::{BudgetRequest, Observation, VehicleQuery};
+use taco_proto::pb;
+use taco_proto::pb::gain_tuner_client::GainTunerClient;
+use taco_sim::dynamics::VehicleState;
+use taco_sim::traj::PiecewisePolynomial;
+use tonic::transport::{Channel, Endpoint, Uri};
+
+use crate::error::GainLoopError;
+use crate::scheduler::Failure;
+use crate::tuner::{Snapshot, TuneError, TuneReply, TuneRequest, Tuner};
+
+/// `host:port` → `http://host:port`; URLs with a scheme are kept.
+pub fn normalize_url(url: &str) -> String {
+    if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    }
+}
+
+/// Whether `url` points at this machine: a loopback IP (127.0.0.0/8, ::1) or `localhost`.
+pub fn is_loopback(url: &str) -> Result<bool, GainLoopError> {
+    let bad = |reason: String| GainLoopError::BadUrl {
+        url: url.to_string(),
+        reason,
+    };
+    let uri: Uri = normalize_url(url)
+        .parse()
+        .map_err(|e| bad(format!("not a URL: {e}")))?;
+    let host = uri
+        .host()
+        .ok_or_else(|| bad("no host".into()))?
+        .trim_start_matches('[')
+        .trim_end_matches(']');
+    if host.eq_ignore_ascii_case("localhost") {
+        return Ok(true);
+    }
+    Ok(host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback()))
+}
+
+/// Refuses a non-loopback target unless `allow_remote`.
+pub fn check_target(url: &str, allow_remote: bool) -> Result<(), GainLoopError> {
+    if is_loopback(url)? || allow_remote {
+        Ok(())
+    } else {
+        Err(GainLoopError::NotLoopback {
+            url: url.to_string(),
+        })
+    }
+}
+
+/// The failure a gRPC status code means for the scheduler.
+pub fn classify(code: tonic::Code) -> Failure {
+    match code {
+        tonic::Code::DeadlineExceeded | tonic::Code::Cancelled => Failure::Timeout,
+        tonic::Code::Unavailable => Failure::Unreachable,
+        tonic::Code::ResourceExhausted => Failure::Overloaded,
+        _ => Failure::Rejected,
+    }
+}
+
+/// A snapshot as a wire query (the reference as a lookahead).
+pub fn query_to_pb(vehicle_id: &str, s: &Snapshot) -> pb::VehicleQuery {
+    taco_proto::vehicle_query_to_pb(&VehicleQuery {
+        vehicle_id: vehicle_id.to_string(),
+        obs: Observation {
+            vel_world_m_s: s.vel_world_m_s,
+            quat_xyzw: s.quat_xyzw,
+            omega_body_rad_s: s.omega_body_rad_s,
+            pos_world_m: Some(s.pos_world_m),
+        },
+        lookahead: s.lookahead_m,
+        weights: None,
+    })
+}
+
+/// Why a call failed: no answer in time, or a status.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum CallError {
+    #[error("no reply before the deadline")]
+    Timeout,
+    #[error("{:?}: {}", .0.code(), .0.message())]
+    Status(tonic::Status),
+}
+
+impl CallError {
+    pub fn code(&self) -> tonic::Code {
+        match self {
+            Self::Timeout => tonic::Code::DeadlineExceeded,
+            Self::Status(s) => s.code(),
+        }
+    }
+}
+
+/// A `GainTuner` client asking for one vehicle's gains per call.
+#[derive(Debug, Clone)]
+pub struct GrpcTuner {
+    client: GainTunerClient<Channel>,
+    budget: Option<pb::SearchBudget>,
+}
+
+/// A budget as the wire sends it (`None`: the server's default).
+fn budget_to_pb(budget: Option<&BudgetRequest>) -> Option<pb::SearchBudget> {
+    budget.map(taco_proto::budget_request_to_pb)
+}
+
+impl GrpcTuner {
+    /// A client for `url` that connects on first use (and reconnects after failures). Must be
+    /// called inside a tokio runtime.
+    pub fn connect_lazy(url: &str, connect_timeout: Duration) -> Result<Self, GainLoopError> {
+        Ok(Self::from_channel(
+            endpoint(url, connect_timeout)?.connect_lazy(),
+        ))
+    }
+
+    pub fn from_channel(channel: Channel) -> Self {
+        Self {
+            client: GainTunerClient::new(channel),
+            budget: None,
+        }
+    }
+
+    /// Sends this search budget instead of the server's default (`None`: the default).
+    pub fn with_budget(mut self, budget: Option<BudgetRequest>) -> Self {
+        self.budget = budget_to_pb(budget.as_ref());
+        self
+    }
+
+    /// One OptimizeGains call; gives up (cancelling it) after `timeout`, which is also sent as
+    /// the gRPC deadline.
+    pub async fn optimize(
+        &self,
+        vehicles: Vec<pb::VehicleQuery>,
+        timeout: Duration,
+    ) -> Result<pb::OptimizeGainsResponse, CallError> {
+        let mut req = tonic::Request::new(pb::OptimizeGainsRequest {
+            vehicles,
+            budget: self.budget,
+            seed: None,
+        });
+        req.set_timeout(timeout);
+        let mut client = self.client.clone();
+        match tokio::time::timeout(timeout, client.optimize_gains(req)).await {
+            Err(_) => Err(CallError::Timeout),
+            Ok(Err(s)) => Err(CallError::Status(s)),
+            Ok(Ok(r)) => Ok(r.into_inner()),
+        }
+    }
+}
+
+/// One AdaptTrajectory call in domain terms (see `taco.v1.AdaptTrajectoryRequest`).
+#[derive(Debug, Clone)]
+pub struct AdaptCall {
+    /// The trajectory to reshape, from the vehicle's current time (`start_time_s` 0).
+    pub trajectory: PiecewisePolynomial,
+    pub state: VehicleState,
+    pub gains: Gains,
+    /// Gradient steps (0: the server's default, 20).
+    pub steps: u32,
+    /// Also re-pick the gains on the adapted trajectory.
+    pub optimize_gains: bool,
+    pub seed: Option<u64>,
+}
+
+/// What AdaptTrajectory returned.
+#[derive(Debug, Clone)]
+pub struct AdaptAnswer {
+    pub trajectory: PiecewisePolynomial,
+    pub gains: Gains,
+    pub initial_predicted_cost: f64,
+    pub final_predicted_cost: f64,
+    pub max_constraint_residual: f64,
+}
+
+impl GrpcTuner {
+    /// One AdaptTrajectory call, given up after `timeout`.
+    pub async fn adapt(
+        &self,
+        call: &AdaptCall,
+        timeout: Duration,
+    ) -> Result<AdaptAnswer, GainLoopError> {
+        let s = &call.state;
+        let mut req = tonic::Request::new(pb::AdaptTrajectoryRequest {
+            trajectory: Some(taco_proto::polynomial_to_pb(&call.trajectory)),
+            state: Some(taco_proto::observation_to_pb(&Observation {
+                vel_world_m_s: s.vel_world_m_s,
+                quat_xyzw: s.quat_xyzw,
+                omega_body_rad_s: s.omega_body_rad_s,
+                pos_world_m: Some(s.pos_world_m),
+            })),
+            start_time_s: 0.0,
+            gains: Some(taco_proto::gains_to_pb(&call.gains)),
+            weights: None,
+            steps: call.steps,
+            step_size: 0.0,
+            max_step_m: 0.0,
+            eval_period_s: 0.0,
+            optimize_gains: call.optimize_gains,
+            budget: self.budget,
+            seed: call.seed,
+        });
+        req.set_timeout(timeout);
+        let mut client = self.client.clone();
+        let r = match tokio::time::timeout(timeout, client.adapt_trajectory(req)).await {
+            Err(_) => return Err(CallError::Timeout.into()),
+            Ok(Err(st)) => return Err(CallError::Status(st).into()),
+            Ok(Ok(r)) => r.into_inner(),
+        };
+        let pb::AdaptTrajectoryResponse {
+            trajectory,
+            initial_predicted_cost,
+            final_predicted_cost,
+            cost_per_step: _,
+            evaluation_points: _,
+            max_constraint_residual,
+            gains,
+            timing: _,
+        } = r;
+        let trajectory = taco_proto::polynomial_from_pb(trajectory, "trajectory")
+            .map_err(GainLoopError::BadReply)?;
+        let gains = taco_proto::gains_from_pb(gains.and_then(|g| g.gains), "gains.gains")
+            .map_err(GainLoopError::BadReply)?;
+        Ok(AdaptAnswer {
+            trajectory,
+            gains,
+            initial_predicted_cost,
+            final_predicted_cost,
+            max_constraint_residual,
+        })
+    }
+}
+
+/// An endpoint for `url` with the client's transport settings.
+pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, GainLoopError> {
+    let url = normalize_url(url);
+    Ok(Endpoint::from_shared(url.clone())
+        .map_err(|e| {
+            // tonic's error says only "transport error"; the reason is its source.
+            let reason = match std::error::Error::source(&e) {
+                Some(s) => format!("{e}: {s}"),
+                None => e.to_string(),
+            };
+            GainLoopError::BadUrl { url, reason }
+        })?
+        .connect_timeout(connect_timeout)
+        .tcp_nodelay(true))
+}
+
+impl Tuner for GrpcTuner {
+    async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
+        let t0 = Instant::now();
+        let q = query_to_pb(&request.vehicle_id, &request.snapshot);
+        let r = self.optimize(vec![q], request.timeout).await.map_err(|e| {
+            let failure = classify(e.code());
+            TuneError::new(
+                failure,
+                format!("{e} (after {:.1} ms)", t0.elapsed().as_secs_f64() * 1e3),
+            )
+        })?;
+        let compute = r.timing.map_or(0.0, |t| t.compute_ms);
+        let choice = match &r.choices[..] {
+            [c] => c,
+            other => {
+                return Err(TuneError::new(
+                    Failure::Rejected,
+                    format!("expected 1 choice, got {}", other.len()),
+                ));
+            }
+        };
+        let gains = taco_proto::gains_from_pb(choice.gains, "choices[0].gains")
+            .map_err(|e| TuneError::new(Failure::Rejected, e.to_string()))?;
+        Ok(TuneReply {
+            gains,
+            predicted_cost: choice.predicted_cost,
+            server_compute_ms: compute,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use taco_core::FieldError;
+
+    #[test]
+    fn loopback_targets() {
+        for u in [
+            "127.0.0.1:50051",
+            "http://127.0.0.1:1",
+            "http://127.1.2.3:80",
+            "http://[::1]:50051",
+            "localhost:50051",
+            "http://LOCALHOST:1",
+        ] {
+            assert!(is_loopback(u).unwrap(), "{u}");
+        }
+        for u in [
+            "10.0.0.1:50051",
+            "http://example.com:80",
+            "http://[2001:db8::1]:1",
+        ] {
+            assert!(!is_loopback(u).unwrap(), "{u}");
+            let e = check_target(u, false).unwrap_err();
+            assert!(
+                matches!(&e, GainLoopError::NotLoopback { url } if url == u),
+                "{e:?}"
+            );
+            assert!(e.to_string().contains("--allow-remote"), "{e}");
+            assert!(check_target(u, true).is_ok());
+        }
+        for bad in ["http://", "http://a b:1"] {
+            let e = is_loopback(bad).unwrap_err();
+            assert!(
+                matches!(&e, GainLoopError::BadUrl { url, .. } if url == bad),
+                "{e:?}"
+            );
+            // A target that is not a URL is refused even with --allow-remote.
+            assert!(check_target(bad, true).is_err());
+        }
+    }
+
+    #[test]
+    fn endpoints_refuse_what_is_not_a_url() {
+        assert!(endpoint("127.0.0.1:50051", Duration::from_secs(1)).is_ok());
+        let e = endpoint("http://a b:1", Duration::from_secs(1)).unwrap_err();
+        let GainLoopError::BadUrl { url, reason } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!(url, "http://a b:1");
+        assert!(reason.contains("invalid"), "{reason}");
+    }
+
+    #[test]
+    fn call_errors_keep_their_status() {
+        let e = GainLoopError::from(CallError::Status(tonic::Status::unavailable("down")));
+        assert_eq!(e.to_string(), "Unavailable: down");
+        assert!(matches!(&e, GainLoopError::Call(c) if c.code() == tonic::Code::Unavailable));
+        let e = GainLoopError::from(CallError::Timeout);
+        assert_eq!(e.to_string(), "no reply before the deadline");
+        let e = GainLoopError::BadReply(FieldError::new("gains.gains", "required"));
+        assert_eq!(e.to_string(), "reply: gains.gains: required");
+    }
+
+    #[test]
+    fn adapt_without_a_server_is_a_call_error() {
+        use taco_sim::params::VehicleParams;
+        use taco_sim::traj::MinSnap;
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        // Nothing listens on port 1: the connection is refused (UNAVAILABLE), or at worst the
+        // deadline passes.
+        let tuner = {
+            let _guard = rt.enter();
+            GrpcTuner::connect_lazy("127.0.0.1:1", Duration::from_millis(200)).unwrap()
+        };
+        let ms = MinSnap::with_avg_speed(&[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], 0.5).unwrap();
+        let call = AdaptCall {
+            trajectory: ms.into(),
+            state: VehicleState::hover_at(&VehicleParams::crazyflie(), [0.0, 0.0, 1.0]),
+            gains: Gains::NOMINAL,
+            steps: 0,
+            optimize_gains: false,
+            seed: None,
+        };
+        let e = rt
+            .block_on(tuner.adapt(&call, Duration::from_secs(2)))
+            .unwrap_err();
+        assert!(
+            matches!(
+                &e,
+                GainLoopError::Call(c)
+                    if matches!(c.code(), tonic::Code::Unavailable | tonic::Code::DeadlineExceeded)
+            ),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn codes_map_to_failures() {
+        assert_eq!(classify(tonic::Code::Unavailable), Failure::Unreachable);
+        assert_eq!(
+            classify(tonic::Code::ResourceExhausted),
+            Failure::Overloaded
+        );
+        assert_eq!(classify(tonic::Code::DeadlineExceeded), Failure::Timeout);
+        assert_eq!(classify(tonic::Code::InvalidArgument), Failure::Rejected);
+        assert_eq!(classify(tonic::Code::Internal), Failure::Rejected);
+    }
+
+    #[test]
+    fn queries_convert_back_through_the_proto_crate() {
+        let s = Snapshot {
+            pos_world_m: [1.0, 2.0, 3.0],
+            vel_world_m_s: [0.1, 0.2, 0.3],
+            quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+            omega_body_rad_s: [0.01, 0.02, 0.03],
+            lookahead_m: std::array::from_fn(|k| [k as f64 * 0.01, 0.0, -0.5]),
+        };
+        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s)).unwrap();
+        assert_eq!(q.vehicle_id, "cf7");
+        assert_eq!(q.obs.vel_world_m_s, s.vel_world_m_s);
+        assert_eq!(q.obs.pos_world_m, Some(s.pos_world_m));
+        assert_eq!(q.lookahead, s.lookahead_m);
+    }
+}

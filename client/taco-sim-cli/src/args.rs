@@ -1,0 +1,135 @@
+//! Argument groups shared by several subcommands (flattened into their `Args`) and the value
+//! parsers of the command line.
+
+use anyhow::Result;
+use taco_core::{BudgetRequest, Gains};
+use taco_gain_loop::scheduler::SchedulerConfig;
+use taco_sim::dynamics::{Integrator, Model};
+
+/// Rigid-body integrator (the rotor lag is always integrated exactly).
+#[derive(clap::Args, Clone, Copy)]
+pub struct IntegratorArgs {
+    #[arg(long, value_enum, default_value_t = IntegratorArg::Rk3)]
+    pub integrator: IntegratorArg,
+    /// Integrator substeps per 10 ms control period.
+    #[arg(long, default_value_t = Model::DEFAULT_SUBSTEPS, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub substeps: u32,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy)]
+pub enum IntegratorArg {
+    Rk4,
+    Rk3,
+    Midpoint,
+}
+
+impl From<IntegratorArg> for Integrator {
+    fn from(a: IntegratorArg) -> Self {
+        match a {
+            IntegratorArg::Rk4 => Integrator::Rk4,
+            IntegratorArg::Rk3 => Integrator::Rk3,
+            IntegratorArg::Midpoint => Integrator::Midpoint,
+        }
+    }
+}
+
+/// The gain-scheduling loop's settings.
+#[derive(clap::Args, Clone, Copy)]
+pub struct LoopArgs {
+    /// Seconds between gain requests.
+    #[arg(long, default_value_t = 0.5)]
+    pub replan_period_s: f64,
+    /// Deadline of a request, ms (default: the replanning period).
+    #[arg(long)]
+    pub deadline_ms: Option<f64>,
+    /// Consecutive misses after which a vehicle flies the nominal gains.
+    #[arg(long, default_value_t = 2)]
+    pub max_misses: u32,
+    /// Longest backoff after an unreachable or overloaded server, s.
+    #[arg(long, default_value_t = 4.0)]
+    pub backoff_max_s: f64,
+}
+
+impl LoopArgs {
+    /// The scheduler's settings (validated).
+    pub fn config(&self) -> Result<SchedulerConfig> {
+        let d = SchedulerConfig::default();
+        let c = SchedulerConfig {
+            replan_period_s: self.replan_period_s,
+            deadline_s: self.deadline_ms.map_or(self.replan_period_s, |ms| ms / 1e3),
+            max_misses: self.max_misses,
+            backoff_initial_s: d.backoff_initial_s.min(self.backoff_max_s),
+            backoff_max_s: self.backoff_max_s,
+            nominal: Gains::NOMINAL,
+        };
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// Search budget sent with each request (unset: the server's defaults).
+#[derive(clap::Args, Clone, Copy)]
+pub struct BudgetArgs {
+    /// N: uniform samples per round.
+    #[arg(long)]
+    pub uniform_samples: Option<usize>,
+    /// N_r: perturbations of the best per iteration.
+    #[arg(long)]
+    pub perturbations: Option<usize>,
+    #[arg(long)]
+    pub iterations: Option<usize>,
+}
+
+impl BudgetArgs {
+    /// The budget overrides (`None`: all unset).
+    pub fn budget(&self) -> Option<BudgetRequest> {
+        BudgetRequest {
+            uniform_samples: self.uniform_samples,
+            perturbations: self.perturbations,
+            iterations: self.iterations,
+            perturbation_std: None,
+        }
+        .overrides()
+    }
+}
+
+/// `lo:hi` with finite lo <= hi.
+pub fn parse_bounds(s: &str) -> Result<[f64; 2], String> {
+    let (a, b) = s
+        .split_once(':')
+        .ok_or_else(|| format!("`{s}`: expected lo:hi"))?;
+    let lo: f64 = a.trim().parse().map_err(|e| format!("`{a}`: {e}"))?;
+    let hi: f64 = b.trim().parse().map_err(|e| format!("`{b}`: {e}"))?;
+    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+        return Err(format!("`{s}`: need finite lo <= hi"));
+    }
+    Ok([lo, hi])
+}
+
+/// `x,y,z`, finite.
+pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|c| c.trim().parse::<f64>().map_err(|e| format!("`{c}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    match <[f64; 3]>::try_from(v) {
+        Ok(p) if p.iter().all(|c| c.is_finite()) => Ok(p),
+        Ok(_) => Err(format!("`{s}`: coordinates must be finite")),
+        Err(v) => Err(format!("`{s}`: expected x,y,z, got {} numbers", v.len())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounds_and_points_parse_or_name_the_bad_value() {
+        assert_eq!(parse_bounds(" 1 : 2.5").unwrap(), [1.0, 2.5]);
+        assert!(parse_bounds("2:1").unwrap_err().contains("lo <= hi"));
+        assert!(parse_bounds("2").unwrap_err().contains("expected lo:hi"));
+        assert_eq!(parse_point("0, -1,2").unwrap(), [0.0, -1.0, 2.0]);
+        assert!(parse_point("0,0").unwrap_err().contains("expected x,y,z"));
+        assert!(parse_point("0,0,inf").unwrap_err().contains("finite"));
+    }
+}

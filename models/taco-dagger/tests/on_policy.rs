@@ -1,0 +1,118 @@
+//! The tuner policy on the tiny fixture model: on-policy states are deterministic, tile across
+//! shards, differ from the random policy's, and the manifest names the model by checksum.
+//! Needs ONNX Runtime (`ORT_DYLIB_PATH`): run through scripts/test.
+
+use std::path::{Path, PathBuf};
+
+use taco_core::SearchBudget;
+use taco_dagger::{TunerPolicy, TunerPolicyConfig};
+use taco_sim::datagen::{DatagenConfig, generate, generate_with};
+use taco_sim::dataset::{DatagenJob, Shard, run_datagen_with, sha256_file};
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../taco-model/tests/fixtures/tiny_full.json")
+}
+
+fn policy(explore: f64) -> TunerPolicy {
+    assert!(
+        std::env::var_os("ORT_DYLIB_PATH").is_some(),
+        "ORT_DYLIB_PATH is unset: run the tests with scripts/test"
+    );
+    TunerPolicy::load(
+        &fixture(),
+        TunerPolicyConfig {
+            explore,
+            budget: SearchBudget {
+                uniform_samples: 16,
+                perturbations: 8,
+                iterations: 1,
+                ..SearchBudget::default()
+            },
+            seed: 3,
+        },
+    )
+    .unwrap()
+}
+
+fn cfg() -> DatagenConfig {
+    DatagenConfig {
+        seed: 9,
+        samples_per_trajectory: 8,
+        closed_loop_fraction: 1.0,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn on_policy_states_are_deterministic_and_tile() {
+    let n = 24;
+    let all = generate_with(&cfg(), 0..n, &mut policy(0.0)).unwrap();
+    let again = generate_with(&cfg(), 0..n, &mut policy(0.0)).unwrap();
+    assert_eq!(all, again);
+    let mut p = policy(0.0);
+    let a = generate_with(&cfg(), 0..11, &mut p).unwrap();
+    let b = generate_with(&cfg(), 11..n, &mut p).unwrap();
+    assert_eq!(&all.obs[..11], &a.obs[..]);
+    assert_eq!(&all.obs[11..], &b.obs[..]);
+    assert_eq!(&all.measures[11..], &b.measures[..]);
+    let random = generate(&cfg(), 0..n).unwrap();
+    assert_eq!(all.gains, random.gains, "sample gains stay uniform");
+    let differ = (0..n as usize)
+        .filter(|&i| all.obs[i] != random.obs[i])
+        .count();
+    assert!(differ > n as usize / 2, "{differ} of {n} states differ");
+    // Full exploration flies uniform gains: other draws again, but still deterministic.
+    let explore = generate_with(&cfg(), 0..n, &mut policy(1.0)).unwrap();
+    assert_eq!(
+        explore,
+        generate_with(&cfg(), 0..n, &mut policy(1.0)).unwrap()
+    );
+    assert_ne!(explore.obs, all.obs);
+}
+
+#[test]
+fn the_manifest_names_the_model() {
+    let dir = std::env::temp_dir().join(format!("taco-dagger-test-{}", std::process::id()));
+    let job = DatagenJob {
+        config: cfg(),
+        samples_total: 16,
+        shard: Shard { index: 1, count: 2 },
+        out_dir: dir.clone(),
+        block: 5,
+        progress: false,
+    };
+    let m = run_datagen_with(&job, &mut policy(0.2)).unwrap();
+    assert_eq!(m.samples, 8);
+    let p = m.policy.expect("policy recorded");
+    assert_eq!(p["kind"], "taco-tuner");
+    assert_eq!(p["explore"], 0.2);
+    assert_eq!(
+        p["metadata_sha256"].as_str().unwrap(),
+        sha256_file(&fixture()).unwrap()
+    );
+    assert_eq!(p["budget"]["uniform_samples"], 16);
+    let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    assert!(text.contains("\"onnx_sha256\""), "{text}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_bad_model_or_setting_is_refused() {
+    let e = TunerPolicy::load(
+        Path::new("/nonexistent/model.json"),
+        TunerPolicyConfig::default(),
+    )
+    .err()
+    .expect("no model");
+    assert!(e.to_string().contains("/nonexistent/model.json"), "{e}");
+    let e = TunerPolicy::load(
+        &fixture(),
+        TunerPolicyConfig {
+            explore: -0.1,
+            ..Default::default()
+        },
+    )
+    .err()
+    .expect("bad explore");
+    assert!(e.to_string().starts_with("explore:"), "{e}");
+}

@@ -1,0 +1,54 @@
+"""Ranking quality of a model as shipped (its ONNX file, through ONNX Runtime) on a ranking
+dataset (`gains_per_state` > 1: consecutive samples share a state and differ in their gains).
+
+Needs numpy and onnxruntime only, not PyTorch, so it runs wherever the models are served:
+
+    python -m models.train.rank_onnx --model models/full.json --data /work/data/rank_onpolicy
+
+Prints the metrics of `metrics.ranking_metrics` as JSON (Spearman of predicted vs true
+J = wᵀc per state, where the predicted-best candidate ranks under the true J).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+from . import data as D
+from . import metrics as M
+
+
+def predict(onnx_path: str, x: np.ndarray, batch: int = 65536) -> np.ndarray:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(onnx_path, opts, providers=["CPUExecutionProvider"])
+    name = sess.get_inputs()[0].name
+    return np.concatenate([sess.run(None, {name: x[i:i + batch]})[0]
+                           for i in range(0, len(x), batch)])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default="models/full.json", help="model metadata JSON")
+    p.add_argument("--data", required=True, help="ranking dataset folder (taco-sim / taco-dagger)")
+    args = p.parse_args()
+    with open(args.model) as f:
+        meta = json.load(f)
+    ds = D.load_dataset(args.data, meta["name"])
+    group = int(ds.manifest["config"].get("gains_per_state", 1))
+    if group < 2:
+        raise SystemExit(f"{args.data}: gains_per_state is {group}; a ranking set needs >= 2")
+    pred = predict(os.path.join(os.path.dirname(args.model), meta["onnx"]), ds.x)
+    out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, meta["default_cost_weights"])
+    out["model"] = args.model
+    out["data"] = args.data
+    out["policy"] = ds.manifest.get("policy")
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,850 @@
+//! The domain-level engine: owns the predictor and answers requests synchronously (the
+//! service calls it from `tokio::task::spawn_blocking`). No wire types here.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use taco_core::{
+    FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES, SearchBudget,
+    VehicleQuery,
+};
+use taco_model::{ModelError, Predictor, PredictorConfig};
+use taco_sim::datagen::query_lookahead;
+use taco_tuner::adapt::{AdaptError, AdaptProblem};
+use taco_tuner::{BatchPredictor, Query, RngStream, SearchError};
+
+pub use taco_tuner::api::{
+    AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
+    PredictOutcome, PredictionRow, Work,
+};
+
+use crate::error::ServerError;
+use crate::predictor::{GradModel, ModelPredictor};
+
+/// Engine settings.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EngineConfig {
+    pub limits: Limits,
+    pub default_budget: SearchBudget,
+}
+
+/// A validated OptimizeGains request: its search queries and resolved budget.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedOptimize {
+    ids: Vec<String>,
+    queries: Vec<Query>,
+    cfg: SearchBudget,
+    /// Candidate rows per refinement round (vehicles × (N + N_r)).
+    round_rows: usize,
+}
+
+impl PreparedOptimize {
+    pub fn vehicles(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn round_rows(&self) -> usize {
+        self.round_rows
+    }
+
+    /// Predictor rows of the whole search (all rounds).
+    pub fn total_rows(&self) -> usize {
+        self.ids.len() * self.cfg.candidates_per_vehicle()
+    }
+}
+
+/// The predictor plus everything needed to answer requests.
+#[derive(Debug)]
+pub struct Engine {
+    predictor: ModelPredictor,
+    /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
+    gradient: Option<GradModel>,
+    kind: ModelKind,
+    bounds: GainBounds,
+    default_weights: [f64; NUM_MEASURES],
+    config: EngineConfig,
+    info: ModelInfo,
+}
+
+/// The model version: the training dataset's checksum when the metadata has one.
+fn model_version(meta: &taco_model::ModelMetadata) -> String {
+    let s = |v: &serde_json::Value, k: &str| v.get(k).and_then(|v| v.as_str()).map(str::to_owned);
+    s(&meta.dataset, "checksum")
+        .map(|c| format!("dataset:{c}"))
+        .or_else(|| s(&meta.training, "run"))
+        .unwrap_or_else(|| "unversioned".into())
+}
+
+/// Every gain within the model's bounds, else INVALID_ARGUMENT `{field}.{gain}`.
+fn check_gain_bounds(
+    bounds: &GainBounds,
+    g: &[f64; NUM_GAINS],
+    field: &str,
+) -> Result<(), ServerError> {
+    for (k, v) in g.iter().enumerate() {
+        let [lo, hi] = bounds.0[k];
+        if !(lo..=hi).contains(v) {
+            return Err(ServerError::invalid(
+                format!("{field}.{}", GAIN_NAMES[k]),
+                format!("{v} is outside the model's bounds [{lo}, {hi}]"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn search_error(e: SearchError<ModelError>) -> ServerError {
+    match e {
+        SearchError::InvalidArgument(FieldError { field, msg }) => match field.as_str() {
+            "budget" => ServerError::invalid(field, msg),
+            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" => {
+                ServerError::invalid(format!("budget.{field}"), msg)
+            }
+            f if f.starts_with("vehicles[") => ServerError::invalid(field, msg),
+            _ => ServerError::Internal(format!("search: `{field}`: {msg}")),
+        },
+        SearchError::Predictor(e) => ServerError::Model(e),
+    }
+}
+
+impl Engine {
+    /// Loads the model at `path` with `threads` ONNX intra-op threads.
+    pub fn load(
+        path: impl AsRef<Path>,
+        threads: usize,
+        config: EngineConfig,
+    ) -> Result<Self, ServerError> {
+        let predictor = Predictor::load_with(
+            path,
+            PredictorConfig {
+                intra_threads: threads,
+                ..PredictorConfig::default()
+            },
+        )?;
+        Self::new(predictor, config)
+    }
+
+    pub fn new(predictor: Predictor, config: EngineConfig) -> Result<Self, ServerError> {
+        config.limits.validate()?;
+        let gradient = if predictor.has_gradient() && predictor.kind() == ModelKind::Full {
+            Some(GradModel::new(predictor.cost_gradient()?))
+        } else {
+            None
+        };
+        let predictor = ModelPredictor::new(predictor);
+        let kind = predictor.context_kind();
+        if predictor.input_dim() != NUM_GAINS + kind.len() {
+            return Err(ServerError::Internal(format!(
+                "model input width {} is not {NUM_GAINS} gains + {} context values",
+                predictor.input_dim(),
+                kind.len()
+            )));
+        }
+        config
+            .default_budget
+            .validate()
+            .map_err(|FieldError { field, msg }| {
+                if field == "budget" {
+                    ServerError::invalid("config.default_budget", msg)
+                } else {
+                    ServerError::invalid(format!("config.default_budget.{field}"), msg)
+                }
+            })?;
+        let bounds = predictor.gain_bounds();
+        let default_weights = predictor.default_weights();
+        let meta = predictor.metadata();
+        let info = ModelInfo {
+            name: meta.name.clone(),
+            version: model_version(meta),
+            input_layout: meta.input_layout.clone(),
+            output_names: meta.output_names.clone(),
+            output_units: meta.output_units.clone(),
+            gain_bounds: bounds,
+            default_weights,
+            horizon_steps: meta.horizon_steps,
+            dt_s: meta.dt_s,
+            lookahead_points: meta.lookahead_points,
+            lookahead_dt_s: meta.lookahead_dt_s,
+            default_budget: config.default_budget,
+            limits: config.limits,
+            supports_adaptation: gradient.is_some(),
+        };
+        Ok(Self {
+            predictor,
+            gradient,
+            kind,
+            bounds,
+            default_weights,
+            config,
+            info,
+        })
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.config.limits
+    }
+
+    pub fn context_kind(&self) -> ModelKind {
+        self.kind
+    }
+
+    fn context(&self, q: &VehicleQuery) -> Vec<f32> {
+        q.context(self.kind)
+    }
+
+    /// Validates an OptimizeGains request and builds its search queries (vehicle `i` draws
+    /// from the RNG stream (seed, i)), without touching the predictor.
+    pub fn prepare_optimize(&self, req: OptimizeRequest) -> Result<PreparedOptimize, ServerError> {
+        let OptimizeRequest {
+            vehicles,
+            budget,
+            seed,
+        } = req;
+        let limits = self.config.limits;
+        limits.check_vehicles(vehicles.len())?;
+        let cfg = budget.resolve(&self.config.default_budget);
+        cfg.validate()
+            .map_err(|e| search_error(SearchError::InvalidArgument(e)))?;
+        let per_round = if cfg.iterations == 0 {
+            cfg.uniform_samples
+        } else {
+            cfg.uniform_samples + cfg.perturbations
+        };
+        match vehicles.len().checked_mul(per_round) {
+            Some(r) if r <= limits.max_round_rows => {}
+            _ => {
+                return Err(ServerError::invalid(
+                    "budget",
+                    format!(
+                        "{} vehicles × {per_round} candidates per round exceed the server's \
+                         limit of {} rows per round",
+                        vehicles.len(),
+                        limits.max_round_rows
+                    ),
+                ));
+            }
+        }
+        let seed = seed.unwrap_or(0);
+        let round_rows = vehicles.len() * per_round;
+        let queries = vehicles
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                Ok(Query {
+                    context: self.context(v),
+                    weights: v.weights.unwrap_or(self.default_weights),
+                    rng: RngStream::new(seed, i as u64),
+                })
+            })
+            .collect::<Result<Vec<_>, ServerError>>()?;
+        Ok(PreparedOptimize {
+            ids: vehicles.into_iter().map(|v| v.vehicle_id).collect(),
+            queries,
+            cfg,
+            round_rows,
+        })
+    }
+
+    /// Chooses gains for every vehicle by batched random search.
+    pub fn optimize(&mut self, req: OptimizeRequest) -> Result<OptimizeOutcome, ServerError> {
+        let prepared = self.prepare_optimize(req)?;
+        self.optimize_batch(vec![prepared])
+            .pop()
+            .unwrap_or_else(|| Err(ServerError::Internal("no outcome".into())))
+    }
+
+    /// Runs prepared requests, coalescing those with the same budget into shared forward
+    /// passes (at most `max_round_rows` candidate rows per round and group). Results are in
+    /// input order and identical to running each request alone (per-vehicle RNG streams).
+    pub fn optimize_batch(
+        &mut self,
+        reqs: Vec<PreparedOptimize>,
+    ) -> Vec<Result<OptimizeOutcome, ServerError>> {
+        let mut out: Vec<Option<Result<OptimizeOutcome, ServerError>>> =
+            (0..reqs.len()).map(|_| None).collect();
+        // Groups of request indices with equal budgets, each within the round-row limit.
+        let mut groups: Vec<(SearchBudget, usize, Vec<usize>)> = Vec::new();
+        for (i, r) in reqs.iter().enumerate() {
+            let max = self.config.limits.max_round_rows;
+            match groups
+                .iter_mut()
+                .find(|(cfg, rows, _)| *cfg == r.cfg && rows + r.round_rows <= max)
+            {
+                Some((_, rows, members)) => {
+                    *rows += r.round_rows;
+                    members.push(i);
+                }
+                None => groups.push((r.cfg, r.round_rows, vec![i])),
+            }
+        }
+        for (cfg, _, members) in groups {
+            let start = Instant::now();
+            let queries: Vec<Query> = members
+                .iter()
+                .flat_map(|&i| reqs[i].queries.iter().cloned())
+                .collect();
+            match taco_tuner::search(&mut self.predictor, &self.bounds, &queries, &cfg) {
+                Ok((choices, stats)) if choices.len() == queries.len() => {
+                    let compute = start.elapsed();
+                    let mut choices = choices.into_iter();
+                    for &i in &members {
+                        let r = &reqs[i];
+                        let mine: Vec<GainChoice> = r
+                            .ids
+                            .iter()
+                            .zip(choices.by_ref())
+                            .map(|(id, c)| GainChoice {
+                                vehicle_id: id.clone(),
+                                gains: Gains::from_array(c.gains),
+                                predicted: c.predicted,
+                                cost: c.cost,
+                            })
+                            .collect();
+                        out[i] = Some(Ok(OptimizeOutcome {
+                            work: Work {
+                                compute,
+                                forward_passes: stats.forward_passes,
+                                rows_evaluated: mine.len() * cfg.candidates_per_vehicle(),
+                                coalesced_requests: members.len(),
+                            },
+                            choices: mine,
+                        }));
+                    }
+                }
+                Ok((choices, _)) => {
+                    let msg = format!(
+                        "search returned {} choices for {} vehicles",
+                        choices.len(),
+                        queries.len()
+                    );
+                    for &i in &members {
+                        out[i] = Some(Err(ServerError::Internal(msg.clone())));
+                    }
+                }
+                Err(e) if members.len() == 1 => out[members[0]] = Some(Err(search_error(e))),
+                // A shared search failed: rerun the members alone so that each error names
+                // its own request's fields.
+                Err(_) => {
+                    for &i in &members {
+                        out[i] = Some(self.search_alone(&reqs[i]));
+                    }
+                }
+            }
+        }
+        out.into_iter()
+            .map(|o| o.unwrap_or_else(|| Err(ServerError::Internal("request not run".into()))))
+            .collect()
+    }
+
+    fn search_alone(&mut self, r: &PreparedOptimize) -> Result<OptimizeOutcome, ServerError> {
+        let start = Instant::now();
+        let (choices, stats) =
+            taco_tuner::search(&mut self.predictor, &self.bounds, &r.queries, &r.cfg)
+                .map_err(search_error)?;
+        if choices.len() != r.ids.len() {
+            return Err(ServerError::Internal(format!(
+                "search returned {} choices for {} vehicles",
+                choices.len(),
+                r.ids.len()
+            )));
+        }
+        Ok(OptimizeOutcome {
+            choices: r
+                .ids
+                .iter()
+                .zip(choices)
+                .map(|(id, c)| GainChoice {
+                    vehicle_id: id.clone(),
+                    gains: Gains::from_array(c.gains),
+                    predicted: c.predicted,
+                    cost: c.cost,
+                })
+                .collect(),
+            work: Work {
+                compute: start.elapsed(),
+                forward_passes: stats.forward_passes,
+                rows_evaluated: stats.rows_evaluated,
+                coalesced_requests: 1,
+            },
+        })
+    }
+
+    /// Reshapes a trajectory by projected gradient steps on the predicted cost
+    /// ([`taco_tuner::adapt`]); optionally re-picks the gains on the result.
+    pub fn adapt(&mut self, req: AdaptRequest) -> Result<AdaptOutcome, ServerError> {
+        let start = Instant::now();
+        let AdaptRequest {
+            trajectory,
+            obs,
+            start_time_s,
+            gains,
+            weights,
+            config,
+            optimize_gains,
+            budget,
+            seed,
+        } = req;
+        let Some(gradient) = self.gradient.as_mut() else {
+            return Err(ServerError::FailedPrecondition(format!(
+                "AdaptTrajectory needs a Full model with a gradient graph (grad_onnx); the \
+                 loaded model `{}` has none",
+                self.info.name
+            )));
+        };
+        let pieces = trajectory.num_segments();
+        if pieces > self.config.limits.max_trajectory_pieces {
+            return Err(ServerError::invalid(
+                "trajectory.pieces",
+                format!(
+                    "{pieces} pieces exceed the server's limit of {}",
+                    self.config.limits.max_trajectory_pieces
+                ),
+            ));
+        }
+        let g = gains.to_array();
+        check_gain_bounds(&self.bounds, &g, "gains")?;
+        let weights = weights.unwrap_or(self.default_weights);
+        let problem = AdaptProblem {
+            trajectory,
+            obs,
+            start_time_s,
+            gains: g,
+            weights,
+        };
+        let adapted =
+            taco_tuner::adapt::adapt(gradient, &problem, &config).map_err(|e| match e {
+                AdaptError::InvalidArgument(e) => ServerError::InvalidArgument(e),
+                AdaptError::Gradient(e) => ServerError::Model(e),
+                AdaptError::Internal(msg) => ServerError::Internal(format!("adaptation: {msg}")),
+            })?;
+        let steps = adapted.cost_per_step.len() + 1;
+        // adapt() has checked that the state has a position.
+        let pos = obs.pos_world_m.ok_or_else(|| {
+            ServerError::invalid("state.position_world_m", "required for adaptation")
+        })?;
+        let query = VehicleQuery {
+            vehicle_id: String::new(),
+            obs,
+            lookahead: query_lookahead(&adapted.trajectory, start_time_s, pos),
+            weights: Some(weights),
+        };
+        let (choice, mut work) = if optimize_gains {
+            let out = self.optimize(OptimizeRequest {
+                vehicles: vec![query],
+                budget,
+                seed,
+            })?;
+            let choice = out.choices.into_iter().next().ok_or_else(|| {
+                ServerError::Internal("the gain search returned no choice".into())
+            })?;
+            (choice, out.work)
+        } else {
+            let out = self.predict(vec![PredictionRow { gains, query }])?;
+            let predicted = out.measures[0];
+            (
+                GainChoice {
+                    vehicle_id: String::new(),
+                    gains,
+                    predicted,
+                    cost: taco_core::cost(&weights, &predicted),
+                },
+                out.work,
+            )
+        };
+        work.forward_passes += steps;
+        work.rows_evaluated += steps * adapted.evaluation_points;
+        work.compute = start.elapsed();
+        work.coalesced_requests = 1;
+        Ok(AdaptOutcome {
+            adapted,
+            gains: choice,
+            work,
+        })
+    }
+
+    /// Time of one forward pass of `rows` rows (best of `reps`), for throughput benchmarks.
+    pub fn time_forward(&mut self, rows: usize, reps: usize) -> Result<Duration, ServerError> {
+        let d = self.predictor.input_dim();
+        let mut x = vec![0.1f32; rows * d];
+        // Gains inside their bounds so the rows are ones the search would send.
+        for r in 0..rows {
+            for k in 0..NUM_GAINS {
+                let [lo, hi] = self.bounds.0[k];
+                x[r * d + k] = (0.5 * (lo + hi)) as f32;
+            }
+        }
+        let mut best = Duration::MAX;
+        for _ in 0..reps.max(1) {
+            let t = Instant::now();
+            self.predictor.predict(&x, rows)?;
+            best = best.min(t.elapsed());
+        }
+        Ok(best)
+    }
+
+    /// Evaluates the predictor on the given rows; gains must lie within the model's bounds.
+    pub fn predict(&mut self, rows: Vec<PredictionRow>) -> Result<PredictOutcome, ServerError> {
+        let start = Instant::now();
+        self.config.limits.check_rows(rows.len())?;
+        let d = self.predictor.input_dim();
+        let mut x = Vec::with_capacity(rows.len() * d);
+        for (i, row) in rows.iter().enumerate() {
+            let g = row.gains.to_array();
+            check_gain_bounds(&self.bounds, &g, &format!("rows[{i}].gains"))?;
+            x.extend(g.map(|v| v as f32));
+            x.extend(self.context(&row.query));
+        }
+        let measures = self.predictor.predict(&x, rows.len())?;
+        if measures.len() != rows.len() {
+            return Err(ServerError::Internal(format!(
+                "predictor returned {} rows for {}",
+                measures.len(),
+                rows.len()
+            )));
+        }
+        Ok(PredictOutcome {
+            measures,
+            work: Work {
+                compute: start.elapsed(),
+                forward_passes: self.predictor.passes_for(rows.len()),
+                rows_evaluated: rows.len(),
+                coalesced_requests: 1,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+
+    use taco_core::{BudgetRequest, LOOKAHEAD_POINTS, Observation, cost};
+    use taco_tuner::adapt::AdaptConfig;
+
+    use super::*;
+
+    fn fixture(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../models/taco-model/tests/fixtures")
+            .join(name)
+    }
+
+    fn engine(name: &str, config: EngineConfig) -> Engine {
+        Engine::load(fixture(name), 1, config).unwrap_or_else(|e| {
+            panic!(
+                "loading the fixture model {name} failed: {e} (run the tests with \
+                 scripts/test, which sets ORT_DYLIB_PATH)"
+            )
+        })
+    }
+
+    fn small() -> EngineConfig {
+        EngineConfig {
+            default_budget: SearchBudget {
+                uniform_samples: 32,
+                perturbations: 16,
+                iterations: 2,
+                perturbation_std: 0.05,
+            },
+            ..EngineConfig::default()
+        }
+    }
+
+    fn query(id: &str, offset: f64) -> VehicleQuery {
+        VehicleQuery {
+            vehicle_id: id.into(),
+            obs: Observation {
+                vel_world_m_s: [0.1, 0.0, 0.0],
+                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                omega_body_rad_s: [0.0; 3],
+                pos_world_m: None,
+            },
+            lookahead: std::array::from_fn(|k| [offset + 0.05 * k as f64, 0.0, 0.0]),
+            weights: None,
+        }
+    }
+
+    fn request(vehicles: Vec<VehicleQuery>, seed: Option<u64>) -> OptimizeRequest {
+        OptimizeRequest {
+            vehicles,
+            budget: BudgetRequest::default(),
+            seed,
+        }
+    }
+
+    #[test]
+    fn optimize_is_bounded_deterministic_and_consistent() {
+        let mut e = engine("tiny_full.json", small());
+        assert_eq!(e.context_kind(), ModelKind::Full);
+        let mut w = [0.0; NUM_MEASURES];
+        w[0] = 2.0;
+        w[7] = 1.0;
+        let mut q2 = query("b", 0.5);
+        q2.weights = Some(w);
+        let req = request(vec![query("a", 0.0), q2], Some(7));
+        let out = e.optimize(req.clone()).unwrap();
+        assert_eq!(out.work.forward_passes, 3);
+        assert_eq!(out.work.rows_evaluated, 2 * (32 + 2 * 48));
+        let ids: Vec<_> = out.choices.iter().map(|c| c.vehicle_id.as_str()).collect();
+        assert_eq!(ids, ["a", "b"]);
+        for (c, weights) in out.choices.iter().zip([e.info().default_weights, w]) {
+            for (k, v) in c.gains.to_array().iter().enumerate() {
+                let [lo, hi] = e.info().gain_bounds.0[k];
+                assert!((lo..=hi).contains(v), "gain {k} = {v}");
+            }
+            assert!((c.cost - cost(&weights, &c.predicted)).abs() <= 1e-9 * c.cost.abs().max(1.0));
+        }
+        let again = e.optimize(req.clone()).unwrap();
+        assert_eq!(again.choices, out.choices);
+        let other = e
+            .optimize(OptimizeRequest {
+                seed: Some(8),
+                ..req.clone()
+            })
+            .unwrap();
+        assert_ne!(other.choices[0].gains, out.choices[0].gains);
+        // Predicting the chosen gains reproduces the predicted measures.
+        let p = e
+            .predict(vec![PredictionRow {
+                gains: out.choices[0].gains,
+                query: query("", 0.0),
+            }])
+            .unwrap();
+        for (a, b) in p.measures[0].iter().zip(&out.choices[0].predicted) {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn budget_overrides_and_seed_default() {
+        let mut e = engine("tiny_full.json", small());
+        let out = e
+            .optimize(OptimizeRequest {
+                vehicles: vec![query("a", 0.0)],
+                budget: BudgetRequest {
+                    uniform_samples: Some(8),
+                    perturbations: Some(4),
+                    iterations: Some(1),
+                    perturbation_std: None,
+                },
+                seed: None,
+            })
+            .unwrap();
+        assert_eq!(out.work.rows_evaluated, 8 + 12);
+        assert_eq!(out.work.forward_passes, 2);
+        let a = e.optimize(request(vec![query("a", 0.0)], None)).unwrap();
+        let b = e.optimize(request(vec![query("a", 0.0)], Some(0))).unwrap();
+        assert_eq!(a.choices, b.choices);
+    }
+
+    #[test]
+    fn notraj_model() {
+        let mut e = engine("tiny_notraj.json", small());
+        assert_eq!(e.context_kind(), ModelKind::NoTraj);
+        assert_eq!(e.info().name, "notraj");
+        assert_eq!(e.info().input_layout.len(), 21);
+        let out = e.optimize(request(vec![query("a", 0.2)], None)).unwrap();
+        assert_eq!(out.choices.len(), 1);
+    }
+
+    fn invalid_field(r: Result<impl std::fmt::Debug, ServerError>) -> String {
+        match r {
+            Err(ServerError::InvalidArgument(FieldError { field, .. })) => field,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
+    /// Coalesced requests get exactly the answers they would get alone.
+    #[test]
+    fn coalescing_is_invisible() {
+        let mut e = engine("tiny_full.json", small());
+        let reqs = [
+            request(vec![query("a", 0.0), query("b", 0.3)], Some(1)),
+            request(vec![query("c", 0.1)], Some(2)),
+            request(vec![query("a", 0.0)], Some(1)),
+            OptimizeRequest {
+                budget: BudgetRequest {
+                    uniform_samples: Some(8),
+                    ..BudgetRequest::default()
+                },
+                ..request(vec![query("d", 0.2)], None)
+            },
+        ];
+        let alone: Vec<OptimizeOutcome> = reqs
+            .iter()
+            .map(|r| e.optimize(r.clone()).unwrap())
+            .collect();
+        let prepared = reqs
+            .iter()
+            .map(|r| e.prepare_optimize(r.clone()).unwrap())
+            .collect();
+        let together = e.optimize_batch(prepared);
+        assert_eq!(together.len(), 4);
+        for (a, t) in alone.iter().zip(&together) {
+            let t = t.as_ref().unwrap();
+            assert_eq!(a.choices, t.choices);
+            assert_eq!(a.work.rows_evaluated, t.work.rows_evaluated);
+        }
+        // Same budget → one group of 3; the smaller budget runs apart.
+        let coalesced: Vec<usize> = together
+            .iter()
+            .map(|t| t.as_ref().unwrap().work.coalesced_requests)
+            .collect();
+        assert_eq!(coalesced, [3, 3, 3, 1]);
+        // The first vehicle of requests 0 and 2 (same seed, same query) agree.
+        assert_eq!(alone[0].choices[0], alone[2].choices[0]);
+    }
+
+    fn adapt_request(optimize_gains: bool) -> AdaptRequest {
+        let wps = [[0.0, 0.0, 1.0], [1.0, 0.5, 1.2], [2.0, -0.5, 1.0]];
+        let ms = taco_sim::traj::MinSnap::with_avg_speed(&wps, 1.5).unwrap();
+        AdaptRequest {
+            trajectory: ms.into_polynomial(),
+            obs: Observation {
+                vel_world_m_s: [0.0; 3],
+                quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+                omega_body_rad_s: [0.0; 3],
+                pos_world_m: Some([0.0, 0.0, 1.0]),
+            },
+            start_time_s: 0.0,
+            gains: Gains::NOMINAL,
+            weights: None,
+            config: AdaptConfig {
+                steps: 5,
+                ..AdaptConfig::default()
+            },
+            optimize_gains,
+            budget: BudgetRequest::default(),
+            seed: Some(3),
+        }
+    }
+
+    #[test]
+    fn adapt_keeps_constraints_and_needs_a_gradient() {
+        let mut e = engine("tiny_full.json", small());
+        assert!(e.info().supports_adaptation);
+        let out = e.adapt(adapt_request(false)).unwrap();
+        assert!(out.adapted.max_constraint_residual < 1e-9);
+        assert!(out.adapted.final_cost <= out.adapted.initial_cost);
+        assert_eq!(out.adapted.cost_per_step.len(), 5);
+        assert_eq!(out.gains.gains, Gains::NOMINAL);
+        let tuned = e.adapt(adapt_request(true)).unwrap();
+        assert_eq!(tuned.adapted, out.adapted, "adaptation is deterministic");
+        assert!(tuned.gains.cost <= out.gains.cost + 1e-9 || tuned.gains.gains != out.gains.gains);
+        let mut bad = adapt_request(false);
+        bad.gains.k_r = 1e6;
+        assert_eq!(invalid_field(e.adapt(bad)), "gains.k_r");
+        let mut nt = engine("tiny_notraj.json", small());
+        assert!(!nt.info().supports_adaptation);
+        assert!(matches!(
+            nt.adapt(adapt_request(false)),
+            Err(ServerError::FailedPrecondition(_))
+        ));
+    }
+
+    #[test]
+    fn refusals_name_the_field() {
+        let mut e = engine(
+            "tiny_full.json",
+            EngineConfig {
+                limits: Limits {
+                    max_vehicles: 2,
+                    max_rows: 3,
+                    max_round_rows: 1000,
+                    ..Limits::default()
+                },
+                ..small()
+            },
+        );
+        assert_eq!(invalid_field(e.optimize(request(vec![], None))), "vehicles");
+        assert_eq!(
+            invalid_field(e.optimize(request(vec![query("a", 0.0); 3], None))),
+            "vehicles"
+        );
+        let big = |b: BudgetRequest| OptimizeRequest {
+            vehicles: vec![query("a", 0.0)],
+            budget: b,
+            seed: None,
+        };
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                iterations: Some(1 << 20),
+                ..Default::default()
+            }))),
+            "budget"
+        );
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                uniform_samples: Some(2000),
+                iterations: Some(0),
+                ..Default::default()
+            }))),
+            "budget"
+        );
+        assert_eq!(
+            invalid_field(e.optimize(big(BudgetRequest {
+                perturbation_std: Some(1.5),
+                ..Default::default()
+            }))),
+            "budget.perturbation_std"
+        );
+        let row = |g: Gains| PredictionRow {
+            gains: g,
+            query: query("", 0.0),
+        };
+        let ok = Gains::from_array([5.0, 5.0, 5.0, 3.0, 3.0, 3.0, 300.0, 40.0]);
+        let mut bad = ok.to_array();
+        bad[6] = 700.0;
+        assert_eq!(invalid_field(e.predict(vec![])), "rows");
+        assert_eq!(invalid_field(e.predict(vec![row(ok); 4])), "rows");
+        assert_eq!(
+            invalid_field(e.predict(vec![row(ok), row(ok), row(Gains::from_array(bad))])),
+            "rows[2].gains.k_r"
+        );
+        assert_eq!(e.predict(vec![row(ok); 3]).unwrap().measures.len(), 3);
+        assert_eq!(LOOKAHEAD_POINTS, 21);
+    }
+
+    #[test]
+    fn bad_config_is_refused() {
+        let p = Predictor::load(fixture("tiny_full.json")).unwrap();
+        let err = Engine::new(
+            p,
+            EngineConfig {
+                default_budget: SearchBudget {
+                    uniform_samples: 0,
+                    ..SearchBudget::default()
+                },
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(
+            invalid_field(Err::<(), _>(err)),
+            "config.default_budget.uniform_samples"
+        );
+        let err = Engine::load("/nonexistent/model.json", 1, EngineConfig::default()).unwrap_err();
+        assert!(matches!(err, ServerError::Model(_)), "{err:?}");
+        assert!(err.to_string().contains("/nonexistent/model.json"), "{err}");
+    }
+
+    #[test]
+    fn large_batches_are_chunked() {
+        let mut e = engine("tiny_full.json", small());
+        let max = e.predictor.max_batch();
+        let d = e.predictor.input_dim();
+        let mut row = vec![0.0f32; d];
+        row[..8].copy_from_slice(&[5.0, 5.0, 5.0, 3.0, 3.0, 3.0, 300.0, 40.0]);
+        row[14] = 1.0;
+        let rows = max + 3;
+        let x: Vec<f32> = row.iter().copied().cycle().take(rows * d).collect();
+        let c = e.predictor.predict(&x, rows).unwrap();
+        assert_eq!(c.len(), rows);
+        assert!((c[0][0] - c[rows - 1][0]).abs() <= 1e-5 * c[0][0].abs().max(1.0));
+        assert_eq!(e.predictor.passes_for(rows), 2);
+    }
+}

@@ -1,0 +1,261 @@
+//! The tonic implementation of `taco.v1.GainTuner`: converts, queues the work on the engine
+//! thread ([`Batcher`]), maps errors. No domain logic here.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use taco_proto::pb;
+use taco_proto::pb::gain_tuner_server::GainTuner;
+use tokio::sync::{Semaphore, oneshot, watch};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::MetadataMap;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+use crate::batcher::{Batcher, Envelope, Job, Reply, parse_grpc_timeout};
+use crate::convert;
+use crate::engine::{Engine, Limits};
+use crate::error::{ServerError, code_name};
+use crate::metrics;
+
+/// Set once shutdown begins; requests arriving afterwards get UNAVAILABLE and open streams
+/// end with UNAVAILABLE.
+#[derive(Debug)]
+pub struct ShutdownFlag(watch::Sender<bool>);
+
+impl Default for ShutdownFlag {
+    fn default() -> Self {
+        Self(watch::channel(false).0)
+    }
+}
+
+impl ShutdownFlag {
+    pub fn begin(&self) {
+        self.0.send_replace(true);
+    }
+
+    pub fn is_set(&self) -> bool {
+        *self.0.borrow()
+    }
+
+    /// Completes once shutdown has begun.
+    pub async fn wait(&self) {
+        let mut rx = self.0.subscribe();
+        // `wait_for` checks the current value first; an error means the sender is gone.
+        let _ = rx.wait_for(|v| *v).await;
+    }
+}
+
+/// The GainTuner service. Cheap to clone; all clones share one engine thread.
+#[derive(Debug, Clone)]
+pub struct TunerService {
+    batcher: Batcher,
+    limits: Limits,
+    info: Arc<pb::ModelInfo>,
+    pending: Arc<Semaphore>,
+    max_pending: usize,
+    shutdown: Arc<ShutdownFlag>,
+}
+
+/// The deadline a client set with `grpc-timeout`, if any.
+fn deadline(md: &MetadataMap, arrived: Instant) -> Option<Instant> {
+    md.get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(parse_grpc_timeout)
+        .map(|d| arrived + d)
+}
+
+impl TunerService {
+    /// `max_pending`: requests queued or running at once; more get RESOURCE_EXHAUSTED.
+    /// `max_batch_time`: predicted work of one coalesced batch.
+    pub fn new(
+        engine: Engine,
+        max_pending: usize,
+        max_batch_time: Duration,
+    ) -> std::io::Result<Self> {
+        let limits = *engine.limits();
+        let info = Arc::new(convert::model_info_to_pb(engine.info()));
+        Ok(Self {
+            batcher: Batcher::spawn(engine, max_batch_time)?,
+            limits,
+            info,
+            pending: Arc::new(Semaphore::new(max_pending)),
+            max_pending,
+            shutdown: Arc::default(),
+        })
+    }
+
+    pub fn shutdown_flag(&self) -> Arc<ShutdownFlag> {
+        self.shutdown.clone()
+    }
+
+    /// Queues a job built by `make` and waits for its answer and queue time.
+    async fn run<T>(
+        &self,
+        arrived: Instant,
+        deadline: Option<Instant>,
+        make: impl FnOnce(Reply<T>) -> Job,
+    ) -> Result<(T, Duration), ServerError> {
+        if self.shutdown.is_set() {
+            return Err(ServerError::Unavailable(
+                "the server is shutting down".into(),
+            ));
+        }
+        let permit = self.pending.clone().try_acquire_owned().map_err(|_| {
+            ServerError::Overloaded(format!("more than {} requests pending", self.max_pending))
+        })?;
+        let (tx, rx) = oneshot::channel();
+        self.batcher.submit(Envelope {
+            job: make(tx),
+            arrived,
+            deadline,
+            permit,
+        })?;
+        rx.await
+            .map_err(|_| ServerError::Internal("the engine dropped the request".into()))?
+    }
+
+    /// One TuneStream message → its answer (errors in-band).
+    async fn stream_answer(&self, msg: pb::TuneStreamRequest) -> pb::TuneStreamResponse {
+        let arrived = Instant::now();
+        let sequence = msg.sequence;
+        let result = async {
+            let req = convert::stream_request(msg, &self.limits)?;
+            self.run(arrived, None, |tx| Job::Optimize(req, tx)).await
+        }
+        .await;
+        metrics::request(
+            "TuneStream",
+            result.as_ref().map_or_else(|e| e.code(), |_| Code::Ok),
+            arrived.elapsed(),
+        );
+        match result {
+            Ok((out, queued)) => convert::stream_response(sequence, out, queued),
+            Err(e) => {
+                tracing::debug!(error = %e, "stream message refused");
+                pb::TuneStreamResponse {
+                    sequence,
+                    result: Some(pb::tune_stream_response::Result::Error(pb::StreamError {
+                        code: code_name(e.code()).into(),
+                        field: e.field().unwrap_or_default().into(),
+                        message: e.to_string(),
+                    })),
+                    timing: None,
+                }
+            }
+        }
+    }
+}
+
+/// Records the request metric and converts the error.
+fn finish<T>(rpc: &'static str, arrived: Instant, r: Result<T, ServerError>) -> Result<T, Status> {
+    let code = r.as_ref().map_or_else(|e| e.code(), |_| Code::Ok);
+    metrics::request(rpc, code, arrived.elapsed());
+    r.map_err(Status::from)
+}
+
+type TuneStreamOut = Pin<Box<dyn Stream<Item = Result<pb::TuneStreamResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl GainTuner for TunerService {
+    async fn optimize_gains(
+        &self,
+        request: Request<pb::OptimizeGainsRequest>,
+    ) -> Result<Response<pb::OptimizeGainsResponse>, Status> {
+        let arrived = Instant::now();
+        let deadline = deadline(request.metadata(), arrived);
+        let r = async {
+            let req = convert::optimize_request(request.into_inner(), &self.limits)?;
+            let (out, queued) = self
+                .run(arrived, deadline, |tx| Job::Optimize(req, tx))
+                .await?;
+            Ok(convert::optimize_response(out, queued))
+        }
+        .await;
+        finish("OptimizeGains", arrived, r).map(Response::new)
+    }
+
+    async fn predict_performance(
+        &self,
+        request: Request<pb::PredictPerformanceRequest>,
+    ) -> Result<Response<pb::PredictPerformanceResponse>, Status> {
+        let arrived = Instant::now();
+        let deadline = deadline(request.metadata(), arrived);
+        let r = async {
+            let rows = convert::predict_request(request.into_inner(), &self.limits)?;
+            let (out, queued) = self
+                .run(arrived, deadline, |tx| Job::Predict(rows, tx))
+                .await?;
+            Ok(convert::predict_response(out, queued))
+        }
+        .await;
+        finish("PredictPerformance", arrived, r).map(Response::new)
+    }
+
+    async fn get_model_info(
+        &self,
+        _request: Request<pb::GetModelInfoRequest>,
+    ) -> Result<Response<pb::ModelInfo>, Status> {
+        let arrived = Instant::now();
+        finish("GetModelInfo", arrived, Ok((*self.info).clone())).map(Response::new)
+    }
+
+    async fn adapt_trajectory(
+        &self,
+        request: Request<pb::AdaptTrajectoryRequest>,
+    ) -> Result<Response<pb::AdaptTrajectoryResponse>, Status> {
+        let arrived = Instant::now();
+        let deadline = deadline(request.metadata(), arrived);
+        let r = async {
+            let req = convert::adapt_request(request.into_inner(), &self.limits)?;
+            let (out, queued) = self
+                .run(arrived, deadline, |tx| Job::Adapt(Box::new(req), tx))
+                .await?;
+            Ok(convert::adapt_response(out, queued))
+        }
+        .await;
+        finish("AdaptTrajectory", arrived, r).map(Response::new)
+    }
+
+    type TuneStreamStream = TuneStreamOut;
+
+    async fn tune_stream(
+        &self,
+        request: Request<Streaming<pb::TuneStreamRequest>>,
+    ) -> Result<Response<Self::TuneStreamStream>, Status> {
+        if self.shutdown.is_set() {
+            return Err(Status::unavailable("the server is shutting down"));
+        }
+        let mut inbound = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let svc = self.clone();
+        metrics::stream_opened();
+        tokio::spawn(async move {
+            loop {
+                let msg = tokio::select! {
+                    m = inbound.message() => m,
+                    () = svc.shutdown.wait() => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
+                        break;
+                    }
+                };
+                match msg {
+                    Ok(Some(m)) => {
+                        let answer = svc.stream_answer(m).await;
+                        if tx.send(Ok(answer)).await.is_err() {
+                            break; // the client went away
+                        }
+                    }
+                    Ok(None) => break, // the client closed its side
+                    Err(status) => {
+                        tracing::debug!(%status, "TuneStream inbound error");
+                        break;
+                    }
+                }
+            }
+            metrics::stream_closed();
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}

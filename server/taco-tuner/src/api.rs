@@ -1,0 +1,176 @@
+//! The tuner service's requests and answers in domain terms — what the wire messages of
+//! `taco.v1` mean once validated (`taco-proto` converts between the two; the server's engine
+//! consumes and produces these). No wire types here.
+
+use std::time::Duration;
+
+use taco_core::{
+    BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
+    VehicleQuery,
+};
+use taco_sim::traj::PiecewisePolynomial;
+
+use crate::adapt::{AdaptConfig, Adapted};
+
+/// Request size limits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Vehicles per OptimizeGains request.
+    pub max_vehicles: usize,
+    /// Rows per PredictPerformance request.
+    pub max_rows: usize,
+    /// Candidate rows of one search round (vehicles × (N + N_r)); bounds the memory of a
+    /// request.
+    pub max_round_rows: usize,
+    /// Pieces of an AdaptTrajectory trajectory (the null-space basis costs O(pieces³)).
+    pub max_trajectory_pieces: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_vehicles: 256,
+            max_rows: 65_536,
+            max_round_rows: 1 << 18,
+            max_trajectory_pieces: 64,
+        }
+    }
+}
+
+fn count_check(n: usize, max: usize, field: &str, what: &str) -> Result<(), FieldError> {
+    if n == 0 {
+        Err(FieldError::new(
+            field,
+            format!("at least one {what} is required"),
+        ))
+    } else if n > max {
+        Err(FieldError::new(
+            field,
+            format!("{n} {what}s exceed the server's limit of {max}"),
+        ))
+    } else {
+        Ok(())
+    }
+}
+
+impl Limits {
+    /// 1 ≤ `n` ≤ `max_vehicles`, else INVALID_ARGUMENT `vehicles`.
+    pub fn check_vehicles(&self, n: usize) -> Result<(), FieldError> {
+        count_check(n, self.max_vehicles, "vehicles", "vehicle")
+    }
+
+    /// 1 ≤ `n` ≤ `max_rows`, else INVALID_ARGUMENT `rows`.
+    pub fn check_rows(&self, n: usize) -> Result<(), FieldError> {
+        count_check(n, self.max_rows, "rows", "row")
+    }
+
+    /// Every limit ≥ 1, else `config.<name>`.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        for (v, name) in [
+            (self.max_vehicles, "max_vehicles"),
+            (self.max_rows, "max_rows"),
+            (self.max_round_rows, "max_round_rows"),
+            (self.max_trajectory_pieces, "max_trajectory_pieces"),
+        ] {
+            if v == 0 {
+                return Err(FieldError::new(format!("config.{name}"), "must be >= 1"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// OptimizeGains in domain terms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimizeRequest {
+    pub vehicles: Vec<VehicleQuery>,
+    pub budget: BudgetRequest,
+    /// `None`: seed 0 (deterministic).
+    pub seed: Option<u64>,
+}
+
+/// The chosen gains of one vehicle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GainChoice {
+    pub vehicle_id: String,
+    pub gains: Gains,
+    pub predicted: [f32; NUM_MEASURES],
+    /// J = wᵀc with the vehicle's weights.
+    pub cost: f64,
+}
+
+/// Work counters of one request.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Work {
+    pub compute: Duration,
+    pub forward_passes: usize,
+    /// Rows evaluated for this request's vehicles.
+    pub rows_evaluated: usize,
+    /// Requests that shared the forward passes (1: ran alone).
+    pub coalesced_requests: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimizeOutcome {
+    /// In request order.
+    pub choices: Vec<GainChoice>,
+    pub work: Work,
+}
+
+/// One PredictPerformance row: gains and the query they are evaluated for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictionRow {
+    pub gains: Gains,
+    pub query: VehicleQuery,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictOutcome {
+    /// In row order.
+    pub measures: Vec<[f32; NUM_MEASURES]>,
+    pub work: Work,
+}
+
+/// AdaptTrajectory in domain terms (the trajectory, state, gains and optional weights are in
+/// `problem`; `None` weights take the model's defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdaptRequest {
+    pub trajectory: PiecewisePolynomial,
+    pub obs: Observation,
+    pub start_time_s: f64,
+    pub gains: Gains,
+    pub weights: Option<[f64; NUM_MEASURES]>,
+    pub config: AdaptConfig,
+    pub optimize_gains: bool,
+    pub budget: BudgetRequest,
+    pub seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdaptOutcome {
+    pub adapted: Adapted,
+    /// The request's gains (or the search's choice) with their prediction at t₀ on the adapted
+    /// trajectory.
+    pub gains: GainChoice,
+    pub work: Work,
+}
+
+/// What GetModelInfo reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    /// `"full"` or `"notraj"`.
+    pub name: String,
+    pub version: String,
+    pub input_layout: Vec<String>,
+    pub output_names: Vec<String>,
+    pub output_units: Vec<String>,
+    pub gain_bounds: GainBounds,
+    pub default_weights: [f64; NUM_MEASURES],
+    pub horizon_steps: u32,
+    pub dt_s: f64,
+    pub lookahead_points: usize,
+    pub lookahead_dt_s: f64,
+    pub default_budget: SearchBudget,
+    pub limits: Limits,
+    pub supports_adaptation: bool,
+}
