@@ -9,8 +9,11 @@ offending field, e.g. ``vehicles[0].state.velocity_world_m_s.y: …``.
 
 from __future__ import annotations
 
+import ipaddress
+import json
 import os
-from collections.abc import Iterable, Iterator
+import socket
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import grpc
@@ -24,11 +27,69 @@ from ._stubs import pb, pb_grpc
 # same on the wire, so they are used under v1's method path.
 _REFLECTION_V1 = "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"
 
+TUNER_SERVICE = "taco.v1.GainTuner"
+
+# Client-side balancing over replicas, done by gRPC's C core: round robin over the addresses
+# whose grpc.health.v1 status of the tuner service is SERVING (a draining or dead replica leaves
+# the rotation, a restarted one rejoins), and a call that finds its replica gone (UNAVAILABLE)
+# is retried on another one.
+BALANCED_SERVICE_CONFIG = {
+    "loadBalancingConfig": [{"round_robin": {}}],
+    "healthCheckConfig": {"serviceName": TUNER_SERVICE},
+    "methodConfig": [
+        {
+            "name": [{"service": TUNER_SERVICE}],
+            "retryPolicy": {
+                "maxAttempts": 3,
+                "initialBackoff": "0.01s",
+                "maxBackoff": "0.1s",
+                "backoffMultiplier": 2,
+                "retryableStatusCodes": ["UNAVAILABLE"],
+            },
+        }
+    ],
+}
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise ValueError(f"replica address {address!r}: expected HOST:PORT")
+    return host.strip("[]"), int(port)
+
+
+def balanced_target(addresses: Sequence[str]) -> str:
+    """The gRPC target for several ``HOST:PORT`` replicas: ``ipv4:a:p,b:q`` (or ``ipv6:``), the
+    host names resolved now (all replicas must be of one address family)."""
+    resolved = []
+    for a in addresses:
+        host, port = _host_port(a)
+        try:
+            ip = ipaddress.ip_address(host)
+        except ValueError:
+            try:
+                infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+            except socket.gaierror as e:
+                raise ValueError(f"replica address {a!r}: cannot resolve {host!r}: {e}") from e
+            ip = ipaddress.ip_address(infos[0][4][0])
+        resolved.append((ip, port))
+    versions = {ip.version for ip, _ in resolved}
+    if len(versions) != 1:
+        raise ValueError(f"replicas {list(addresses)!r} mix IPv4 and IPv6 addresses")
+    if versions == {4}:
+        return "ipv4:" + ",".join(f"{ip}:{port}" for ip, port in resolved)
+    return "ipv6:" + ",".join(f"[{ip}]:{port}" for ip, port in resolved)
+
 
 class TacoClient:
-    """A client of one taco server.
+    """A client of one taco server, or of several replicas.
 
-    ``address``: ``host:port``. ``token``: sent as ``authorization: Bearer <token>`` metadata on
+    ``address``: ``host:port``; several replicas as a list or a comma-separated string
+    (``"10.0.0.5:50051,10.0.0.6:50051"``), or a ``dns:///name:port`` target whose name resolves
+    to every replica (a Kubernetes headless Service). With several replicas (or ``dns:``) the
+    channel balances round robin over the healthy ones and retries a call whose replica is gone
+    (``BALANCED_SERVICE_CONFIG``); with TLS the certificate is checked against the first host
+    name unless ``options`` sets ``grpc.ssl_target_name_override``. ``token``: sent as ``authorization: Bearer <token>`` metadata on
     every call. ``tls_root_cert``: PEM bytes or a path to a PEM file of the root certificate(s)
     to trust, or ``True`` for the system's roots; None (default) → plaintext. ``timeout``: the
     default deadline of every call in seconds (None: none). Use as a context manager or call
@@ -37,18 +98,44 @@ class TacoClient:
 
     def __init__(
         self,
-        address: str,
+        address: str | Sequence[str],
         token: str | None = None,
         tls_root_cert: bytes | str | os.PathLike[str] | bool | None = None,
         *,
         timeout: float | None = None,
         options: list[tuple[str, Any]] | None = None,
     ) -> None:
-        self.address = address
+        if isinstance(address, str):
+            replicas = [a.strip() for a in address.split(",") if a.strip()]
+        else:
+            replicas = [a.strip() for a in address]
+        if not replicas:
+            raise ValueError("address: at least one HOST:PORT is required")
+        self.address = ",".join(replicas)
         self.timeout = timeout
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        options = list(options or [])
+        if len(replicas) > 1 or replicas[0].startswith("dns:"):
+            target = replicas[0] if len(replicas) == 1 else balanced_target(replicas)
+            if len(replicas) > 1:
+                # The target's text would be the :authority, and a comma-separated list is not a
+                # valid one (the server resets such streams); name the first replica instead.
+                options.append(("grpc.default_authority", replicas[0]))
+            options.append(("grpc.service_config", json.dumps(BALANCED_SERVICE_CONFIG)))
+            options.append(("grpc.enable_retries", 1))
+            # Reconnect to a restarted replica within about a second (gRPC's default backoff
+            # grows to two minutes).
+            options.append(("grpc.initial_reconnect_backoff_ms", 100))
+            options.append(("grpc.min_reconnect_backoff_ms", 100))
+            options.append(("grpc.max_reconnect_backoff_ms", 1000))
+            if len(replicas) > 1 and tls_root_cert not in (None, False):
+                keys = {k for k, _ in options}
+                if "grpc.ssl_target_name_override" not in keys:
+                    options.append(("grpc.ssl_target_name_override", _host_port(replicas[0])[0]))
+        else:
+            target = replicas[0]
         if tls_root_cert is None or tls_root_cert is False:
-            self._channel = grpc.insecure_channel(address, options=options)
+            self._channel = grpc.insecure_channel(target, options=options)
         else:
             if tls_root_cert is True:
                 roots = None
@@ -58,7 +145,7 @@ class TacoClient:
                 with open(tls_root_cert, "rb") as f:
                     roots = f.read()
             creds = grpc.ssl_channel_credentials(root_certificates=roots)
-            self._channel = grpc.secure_channel(address, creds, options=options)
+            self._channel = grpc.secure_channel(target, creds, options=options)
         self.stub = pb_grpc.GainTunerStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._reflection = self._channel.stream_stream(

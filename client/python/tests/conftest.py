@@ -67,10 +67,10 @@ def server_env() -> dict[str, str]:
 class Server:
     """A taco-server process; ``address`` is what it printed after ``listening on``."""
 
-    def __init__(self, *extra: str) -> None:
+    def __init__(self, *extra: str, listen: str = "127.0.0.1:0") -> None:
         self._stderr = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(
-            [str(server_binary()), "--model", MODEL, "--listen", "127.0.0.1:0", *extra],
+            [str(server_binary()), "--model", MODEL, "--listen", listen, *extra],
             cwd=REPO,
             env=server_env(),
             stdin=subprocess.DEVNULL,

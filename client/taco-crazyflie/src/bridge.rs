@@ -4,12 +4,11 @@
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::Duration;
 
 use taco_core::BudgetRequest;
 use taco_core::Gains;
 use taco_gain_loop::gain_loop::GainLoop;
-use taco_gain_loop::grpc::GrpcTuner;
+use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet};
 use taco_gain_loop::scheduler::SchedulerConfig;
 
 use crate::clock::Clock;
@@ -17,21 +16,21 @@ use crate::error::BridgeError;
 use crate::mission::{Mission, MissionReport, PoseSlot, run};
 use crate::vehicle::Vehicle;
 
-/// The gain loop for one vehicle `id` asking `url` (lazily connected, so an unreachable
-/// server is a miss, not an error), paced by `clock`, first tick at the clock's now. Fails on
-/// a `url` that is not a URL ([`BridgeError::GainLoop`]) or an invalid `cfg`
-/// ([`BridgeError::Invalid`]).
+/// The gain loop for one vehicle `id` asking the server replicas at `urls` (one or more,
+/// balanced and failed over by [`ReplicaSet`]; lazily connected, so an unreachable server is a
+/// miss, not an error), paced by `clock`, first tick at the clock's now. Fails on a `url` that
+/// is not a URL ([`BridgeError::GainLoop`]) or an invalid `cfg` ([`BridgeError::Invalid`]).
 pub fn gain_loop(
-    url: &str,
+    urls: &[String],
     budget: Option<BudgetRequest>,
     cfg: &SchedulerConfig,
     rt: &tokio::runtime::Handle,
     clock: &dyn Clock,
     id: &str,
     initial: Gains,
-) -> Result<GainLoop<GrpcTuner>, BridgeError> {
+) -> Result<GainLoop<ReplicaSet>, BridgeError> {
     let _guard = rt.enter();
-    let tuner = GrpcTuner::connect_lazy(url, Duration::from_secs(1))?.with_budget(budget);
+    let tuner = ReplicaSet::connect_lazy(urls, budget, ReplicaOptions::default())?;
     Ok(GainLoop::new(
         Arc::new(tuner),
         rt.clone(),
@@ -48,7 +47,7 @@ pub fn fly_on_control_thread<V, C>(
     mut vehicle: V,
     clock: C,
     mission: Mission,
-    mut gain_loop: Option<GainLoop<GrpcTuner>>,
+    mut gain_loop: Option<GainLoop<ReplicaSet>>,
     interrupt: Arc<AtomicBool>,
     poses: Option<PoseSlot>,
 ) -> (MissionReport, V)

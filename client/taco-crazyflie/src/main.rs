@@ -47,9 +47,10 @@ struct Cli {
     /// Fly the simulated Crazyflie instead of a radio.
     #[arg(long)]
     sim: bool,
-    /// taco-server URL (http://HOST:50051); without it the gains stay at --gains.
-    #[arg(long)]
-    server: Option<String>,
+    /// taco-server URL (http://HOST:50051); without it the gains stay at --gains. Several
+    /// replicas: comma-separated or the flag repeated (balanced, failed over).
+    #[arg(long, value_delimiter = ',')]
+    server: Vec<String>,
     /// Allow a non-loopback server.
     #[arg(long)]
     allow_remote: bool,
@@ -152,18 +153,7 @@ enum CutKind {
 }
 
 fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|c| {
-            c.trim()
-                .parse::<f64>()
-                .map_err(|_| format!("`{c}` is not a number"))
-        })
-        .collect::<Result<_, _>>()?;
-    match v[..] {
-        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
-        _ => Err(format!("expected X,Y,Z (3 finite numbers), got `{s}`")),
-    }
+    taco_core::error::parse_xyz("X,Y,Z", s).map_err(|e| e.msg)
 }
 
 fn main() {
@@ -255,7 +245,7 @@ fn real_main(cli: Cli) -> Result<i32> {
     if let Some(uri) = &cli.uri {
         validate_uri(uri)?;
     }
-    if let Some(url) = &cli.server {
+    for url in &cli.server {
         check_target(url, cli.allow_remote)?;
     }
     let sched = scheduler_config(&cli)?;
@@ -295,11 +285,11 @@ fn real_main(cli: Cli) -> Result<i32> {
         "trajectory: {:.2} s; vehicle: {}; gains: {}",
         traj.duration_s().unwrap_or(0.0),
         cli.uri.as_deref().unwrap_or("simulated Crazyflie"),
-        cli.server
-            .as_deref()
-            .map_or("fixed (no --server)".to_string(), |s| format!(
-                "TACO from {s} every 0.5 s"
-            ))
+        if cli.server.is_empty() {
+            "fixed (no --server)".to_string()
+        } else {
+            format!("TACO from {} every 0.5 s", cli.server.join(", "))
+        }
     );
 
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -328,9 +318,18 @@ fn real_main(cli: Cli) -> Result<i32> {
     };
     let initial = mission.config().initial_gains;
     let make_loop = |clock: &dyn Clock| -> Result<_> {
-        cli.server
-            .as_deref()
-            .map(|url| gain_loop(url, budget(&cli), &sched, rt.handle(), clock, "cf", initial))
+        (!cli.server.is_empty())
+            .then(|| {
+                gain_loop(
+                    &cli.server,
+                    budget(&cli),
+                    &sched,
+                    rt.handle(),
+                    clock,
+                    "cf",
+                    initial,
+                )
+            })
             .transpose()
             .context("starting the gain loop")
     };
@@ -391,7 +390,7 @@ fn sim_flight<C: Clock + Clone + 'static>(
     make_loop: impl Fn(
         &dyn Clock,
     ) -> Result<
-        Option<taco_gain_loop::gain_loop::GainLoop<taco_gain_loop::grpc::GrpcTuner>>,
+        Option<taco_gain_loop::gain_loop::GainLoop<taco_gain_loop::replicas::ReplicaSet>>,
     >,
     interrupt: Arc<AtomicBool>,
     poses: Option<PoseSlot>,

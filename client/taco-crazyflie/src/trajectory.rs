@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use taco_core::FieldError;
-use taco_sim::traj::{AnyTrajectory, MinSnap, PiecewiseError, PiecewisePolynomial, TrajError};
+use taco_sim::traj::{AnyTrajectory, MinSnap, PiecewisePolynomial, TIME_SCALE_RANGE, TrajError};
 
 use crate::error::BridgeError;
 
@@ -15,43 +15,22 @@ pub fn from_csv(
     offset_world_m: [f64; 3],
     time_scale: f64,
 ) -> Result<AnyTrajectory, BridgeError> {
-    if !(time_scale.is_finite() && (0.5..=10.0).contains(&time_scale)) {
+    if !(time_scale.is_finite() && TIME_SCALE_RANGE.contains(&time_scale)) {
         return Err(FieldError::new(
             "time_scale",
-            format!("time scale must be in 0.5 ..= 10, got {time_scale}"),
+            format!(
+                "time scale must be in {} ..= {}, got {time_scale}",
+                TIME_SCALE_RANGE.start(),
+                TIME_SCALE_RANGE.end()
+            ),
         )
         .into());
     }
     let p = PiecewisePolynomial::from_csv_path(path).map_err(TrajError::from)?;
     Ok(AnyTrajectory::Piecewise(
-        transform(&p, offset_world_m, time_scale).map_err(TrajError::from)?,
+        p.shifted_scaled(offset_world_m, time_scale)
+            .map_err(TrajError::from)?,
     ))
-}
-
-/// p'(t) = p(t / s) + offset: coefficient j of every piece divided by s^j.
-fn transform(
-    p: &PiecewisePolynomial,
-    off: [f64; 3],
-    s: f64,
-) -> Result<PiecewisePolynomial, PiecewiseError> {
-    let coeffs = p
-        .coeffs()
-        .iter()
-        .map(|seg| {
-            let mut c = *seg;
-            for (axis, poly) in c.iter_mut().enumerate() {
-                for (j, cj) in poly.iter_mut().enumerate() {
-                    *cj /= s.powi(j as i32);
-                }
-                if axis < 3 {
-                    poly[0] += off[axis];
-                }
-            }
-            c
-        })
-        .collect();
-    let durations = p.durations_s().iter().map(|d| d * s).collect();
-    PiecewisePolynomial::new(durations, coeffs)
 }
 
 /// A generated shape.

@@ -23,7 +23,7 @@ use taco_crazyflie::sim_vehicle::{
 use taco_crazyflie::trajectory::{ShapeSpec, from_csv};
 use taco_crazyflie::vehicle::Vehicle;
 use taco_e2e::{Server, workspace_root};
-use taco_gain_loop::grpc::GrpcTuner;
+use taco_gain_loop::replicas::ReplicaSet;
 use taco_gain_loop::scheduler::{GainSource, SchedulerConfig};
 use taco_sim::traj::AnyTrajectory;
 
@@ -123,7 +123,7 @@ fn fly(url: Option<&str>, traj: AnyTrajectory, sched: SchedulerConfig, at: Vec<A
     let m = mission(traj);
     let gl = url.map(|u| {
         gain_loop(
-            u,
+            &[u.to_string()],
             budget(),
             &sched,
             rt.handle(),
@@ -215,7 +215,7 @@ fn flies_figure8_with_taco_gains_and_lands() {
         let clock = VirtualClock::new();
         let mut v = SimVehicle::new(SimVehicleConfig::default(), clock.clone()).unwrap();
         let never = AtomicBool::new(false);
-        let r = run::<_, _, GrpcTuner>(&mut v, &clock, mission(figure8()), None, &never, None);
+        let r = run::<_, _, ReplicaSet>(&mut v, &clock, mission(figure8()), None, &never, None);
         assert_eq!(r.outcome, Outcome::Completed);
         r.tracking_error.unwrap().mean_m
     };

@@ -41,7 +41,7 @@ fn short_hop_on_a_real_crazyflie() {
     let clock = WallClock::new();
     let gl = std::env::var("TACO_SERVER_URL").ok().map(|u| {
         gain_loop(
-            &u,
+            std::slice::from_ref(&u),
             None,
             &SchedulerConfig::default(),
             rt.handle(),

@@ -14,6 +14,9 @@ pub enum GainLoopError {
     /// A server address that is not a usable URL.
     #[error("`{url}`: {reason}")]
     BadUrl { url: String, reason: String },
+    /// A server that could not be connected to.
+    #[error("cannot connect to `{url}`: {reason}")]
+    Unreachable { url: String, reason: String },
     /// A server on another machine without `--allow-remote`.
     #[error("`{url}` is not a loopback address; pass --allow-remote to target another machine")]
     NotLoopback { url: String },

@@ -104,6 +104,7 @@ impl CallError {
 #[derive(Debug, Clone)]
 pub struct GrpcTuner {
     client: GainTunerClient<Channel>,
+    channel: Channel,
     budget: Option<pb::SearchBudget>,
 }
 
@@ -123,7 +124,8 @@ impl GrpcTuner {
 
     pub fn from_channel(channel: Channel) -> Self {
         Self {
-            client: GainTunerClient::new(channel),
+            client: GainTunerClient::new(channel.clone()),
+            channel,
             budget: None,
         }
     }
@@ -254,34 +256,65 @@ pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, GainLo
         .tcp_nodelay(true))
 }
 
+/// The service name the server's grpc.health.v1 reports for the tuner.
+pub const TUNER_SERVICE: &str = "taco.v1.GainTuner";
+
+impl GrpcTuner {
+    /// grpc.health.v1 Check of the tuner service: whether the server says SERVING within
+    /// `timeout` (a draining server says NOT_SERVING; a dead one does not answer).
+    pub async fn is_serving(&self, timeout: Duration) -> bool {
+        use tonic_health::pb::health_check_response::ServingStatus;
+        let mut client = tonic_health::pb::health_client::HealthClient::new(self.channel.clone());
+        let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest {
+            service: TUNER_SERVICE.to_string(),
+        });
+        req.set_timeout(timeout);
+        match tokio::time::timeout(timeout, client.check(req)).await {
+            Ok(Ok(r)) => r.into_inner().status == ServingStatus::Serving as i32,
+            _ => false,
+        }
+    }
+}
+
+/// The one choice of a one-vehicle OptimizeGains reply, in domain terms (a malformed reply is
+/// [`Failure::Rejected`]).
+pub fn reply_from_pb(r: pb::OptimizeGainsResponse) -> Result<TuneReply, TuneError> {
+    let compute = r.timing.map_or(0.0, |t| t.compute_ms);
+    let choice = match &r.choices[..] {
+        [c] => c,
+        other => {
+            return Err(TuneError::new(
+                Failure::Rejected,
+                format!("expected 1 choice, got {}", other.len()),
+            ));
+        }
+    };
+    let gains = taco_proto::gains_from_pb(choice.gains, "choices[0].gains")
+        .map_err(|e| TuneError::new(Failure::Rejected, e.to_string()))?;
+    Ok(TuneReply {
+        gains,
+        predicted_cost: choice.predicted_cost,
+        server_compute_ms: compute,
+    })
+}
+
+/// A failed call as the scheduler sees it, with the time it took.
+pub fn tune_error(e: &CallError, elapsed: Duration) -> TuneError {
+    TuneError::new(
+        classify(e.code()),
+        format!("{e} (after {:.1} ms)", elapsed.as_secs_f64() * 1e3),
+    )
+}
+
 impl Tuner for GrpcTuner {
     async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
         let t0 = Instant::now();
         let q = query_to_pb(&request.vehicle_id, &request.snapshot);
-        let r = self.optimize(vec![q], request.timeout).await.map_err(|e| {
-            let failure = classify(e.code());
-            TuneError::new(
-                failure,
-                format!("{e} (after {:.1} ms)", t0.elapsed().as_secs_f64() * 1e3),
-            )
-        })?;
-        let compute = r.timing.map_or(0.0, |t| t.compute_ms);
-        let choice = match &r.choices[..] {
-            [c] => c,
-            other => {
-                return Err(TuneError::new(
-                    Failure::Rejected,
-                    format!("expected 1 choice, got {}", other.len()),
-                ));
-            }
-        };
-        let gains = taco_proto::gains_from_pb(choice.gains, "choices[0].gains")
-            .map_err(|e| TuneError::new(Failure::Rejected, e.to_string()))?;
-        Ok(TuneReply {
-            gains,
-            predicted_cost: choice.predicted_cost,
-            server_compute_ms: compute,
-        })
+        let r = self
+            .optimize(vec![q], request.timeout)
+            .await
+            .map_err(|e| tune_error(&e, t0.elapsed()))?;
+        reply_from_pb(r)
     }
 }
 

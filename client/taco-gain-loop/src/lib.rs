@@ -9,6 +9,7 @@
 //! tuner       Snapshot (state + 1 s lookahead) and the Tuner trait
 //! grpc        Tuner over taco.v1.GainTuner/OptimizeGains (tonic), loopback check; the only
 //!             module that sees wire types
+//! replicas    several server replicas behind one Tuner: round robin, health checks, failover
 //! guard       training-envelope guard: nominal gains far outside the predictor's states
 //! gain_loop   the driver: one Scheduler per vehicle of a Fleet, requests on tokio
 //! stats       latency percentiles and process resource use for the reports
@@ -17,6 +18,7 @@ pub mod error;
 pub mod gain_loop;
 pub mod grpc;
 pub mod guard;
+pub mod replicas;
 pub mod scheduler;
 pub mod stats;
 pub mod tuner;

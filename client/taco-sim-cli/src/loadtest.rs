@@ -18,22 +18,24 @@ use taco_core::BudgetRequest;
 use tokio::time::Instant;
 
 use crate::queries::QueryPool;
-use taco_gain_loop::grpc::{GrpcTuner, endpoint, query_to_pb};
+use taco_gain_loop::grpc::{GrpcTuner, query_to_pb};
+use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet, ReplicaStats};
 use taco_gain_loop::stats::{Summary, cpu_seconds};
 
 /// Settings of a load test.
 #[derive(Debug, Clone)]
 pub struct LoadtestConfig {
-    pub url: String,
+    /// The server replicas (one or more), balanced and failed over by a [`ReplicaSet`].
+    pub urls: Vec<String>,
     pub vehicles: usize,
     pub rate_hz: f64,
     pub duration_s: f64,
     pub deadline: Duration,
-    /// HTTP/2 connections shared by the vehicles (round robin).
+    /// HTTP/2 connections per replica, shared by the vehicles (round robin).
     pub connections: usize,
     pub seed: u64,
-    /// The server's pid, to report its CPU time (same machine only).
-    pub server_pid: Option<u32>,
+    /// The servers' pids, to report their CPU time (same machine only).
+    pub server_pids: Vec<u32>,
     pub budget: Option<BudgetRequest>,
 }
 
@@ -51,6 +53,9 @@ impl LoadtestConfig {
         if self.deadline.is_zero() {
             return Err("the deadline must be > 0".into());
         }
+        if self.urls.is_empty() {
+            return Err("--server: at least one endpoint is required".into());
+        }
         if self.connections == 0 {
             return Err("--connections must be >= 1".into());
         }
@@ -66,6 +71,7 @@ pub fn default_connections(vehicles: usize) -> usize {
 /// What a load test measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadtestReport {
+    /// The replicas, comma-separated.
     pub target: String,
     pub vehicles: usize,
     pub rate_hz: f64,
@@ -93,7 +99,10 @@ pub struct LoadtestReport {
     pub send_lag_ms: Option<Summary>,
     pub wall_s: f64,
     pub client_cpu_s: Option<f64>,
+    /// CPU time of the --server-pid processes together.
     pub server_cpu_s: Option<f64>,
+    /// Per replica: calls answered and failed (a failed call moved on to the next replica).
+    pub replicas: Vec<ReplicaStats>,
 }
 
 const CODES: usize = 17;
@@ -113,17 +122,12 @@ fn code_name(i: usize) -> String {
     format!("{:?}", tonic::Code::from_i32(i as i32))
 }
 
-async fn connect_all(cfg: &LoadtestConfig) -> Result<Vec<GrpcTuner>, String> {
-    let mut out = Vec::with_capacity(cfg.connections);
-    for _ in 0..cfg.connections {
-        let ch = endpoint(&cfg.url, Duration::from_secs(5))
-            .map_err(|e| e.to_string())?
-            .connect()
-            .await
-            .map_err(|e| format!("connecting to {}: {e}", cfg.url))?;
-        out.push(GrpcTuner::from_channel(ch).with_budget(cfg.budget));
+/// CPU seconds of all `pids` together (`None` if one cannot be read).
+fn servers_cpu_s(pids: &[u32]) -> Option<f64> {
+    if pids.is_empty() {
+        return None;
     }
-    Ok(out)
+    pids.iter().map(|p| cpu_seconds(Some(*p))).sum()
 }
 
 /// Runs the load test (inside a tokio runtime).
@@ -132,22 +136,31 @@ pub async fn loadtest(
     pool: Arc<QueryPool>,
 ) -> Result<LoadtestReport, String> {
     cfg.validate()?;
-    let tuners = connect_all(cfg).await?;
+    let replicas = Arc::new(
+        ReplicaSet::connect(
+            &cfg.urls,
+            cfg.budget,
+            ReplicaOptions {
+                connect_timeout: Duration::from_secs(5),
+                connections: cfg.connections,
+                ..Default::default()
+            },
+        )
+        .await
+        .map_err(|e| e.to_string())?,
+    );
     let period = Duration::from_secs_f64(1.0 / cfg.rate_hz);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let phases: Vec<Duration> = (0..cfg.vehicles)
         .map(|_| period.mul_f64(rng.random::<f64>()))
         .collect();
-    let cpu0 = (
-        cpu_seconds(None),
-        cfg.server_pid.and_then(|p| cpu_seconds(Some(p))),
-    );
+    let cpu0 = (cpu_seconds(None), servers_cpu_s(&cfg.server_pids));
     // Start once every task is spawned.
     let t0 = Instant::now() + Duration::from_millis(100);
     let end = t0 + Duration::from_secs_f64(cfg.duration_s);
     let mut tasks = Vec::with_capacity(cfg.vehicles);
     for (v, phase) in phases.into_iter().enumerate() {
-        let tuner = tuners[v % tuners.len()].clone();
+        let replicas = replicas.clone();
         let pool = pool.clone();
         let deadline = cfg.deadline;
         tasks.push(tokio::spawn(async move {
@@ -163,10 +176,15 @@ pub async fn loadtest(
                 rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
                 let q = query_to_pb(&id, pool.get(v, u64::from(k)));
                 rec.sent += 1;
-                let r = tuner.optimize(vec![q], deadline).await;
+                let r = replicas
+                    .call(deadline, |_, t, left| {
+                        let q = q.clone();
+                        async move { t.optimize(vec![q], left).await }
+                    })
+                    .await;
                 let lat = sent.elapsed();
                 match r {
-                    Ok(resp) => {
+                    Ok((resp, _)) => {
                         rec.ok += 1;
                         rec.latency_ms.push((lat.as_secs_f64() * 1e3) as f32);
                         if let Some(t) = resp.timing {
@@ -201,13 +219,10 @@ pub async fn loadtest(
         all.lag_ms.extend(r.lag_ms);
     }
     let wall = (Instant::now() - t0).as_secs_f64();
-    let cpu1 = (
-        cpu_seconds(None),
-        cfg.server_pid.and_then(|p| cpu_seconds(Some(p))),
-    );
+    let cpu1 = (cpu_seconds(None), servers_cpu_s(&cfg.server_pids));
     let f64s = |v: &[f32]| v.iter().map(|x| f64::from(*x)).collect::<Vec<_>>();
     Ok(LoadtestReport {
-        target: cfg.url.clone(),
+        target: cfg.urls.join(","),
         vehicles: cfg.vehicles,
         rate_hz: cfg.rate_hz,
         duration_s: cfg.duration_s,
@@ -232,6 +247,7 @@ pub async fn loadtest(
         wall_s: wall,
         client_cpu_s: cpu0.0.zip(cpu1.0).map(|(a, b)| b - a),
         server_cpu_s: cpu0.1.zip(cpu1.1).map(|(a, b)| b - a),
+        replicas: replicas.stats(),
     })
 }
 
@@ -239,7 +255,7 @@ impl std::fmt::Display for LoadtestReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "loadtest {}: {} vehicles × {} Hz for {} s (offered {:.0} req/s), deadline {:.0} ms, {} connections",
+            "loadtest {}: {} vehicles × {} Hz for {} s (offered {:.0} req/s), deadline {:.0} ms, {} connections per replica",
             self.target,
             self.vehicles,
             self.rate_hz,
@@ -288,6 +304,15 @@ impl std::fmt::Display for LoadtestReport {
                 "send lag behind schedule: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
                 l.p50, l.p99, l.max
             )?;
+        }
+        if self.replicas.len() > 1 {
+            for r in &self.replicas {
+                writeln!(
+                    f,
+                    "replica {}: answered {}, failed {}, went down {}×, came back {}×",
+                    r.url, r.answered, r.failed, r.went_down, r.came_back
+                )?;
+            }
         }
         let cpu = |s: Option<f64>| {
             s.map_or("n/a".to_string(), |s| {

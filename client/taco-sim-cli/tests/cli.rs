@@ -184,6 +184,106 @@ fn fly_bundled_figure8() {
     assert!(!o.status.success());
 }
 
+/// The bundled figure-8 as other producers write it: uav_trajectories' trailing comma on every
+/// line (header too), CRLF line ends and blank lines, lower-case `duration`, spaces and a BOM.
+fn figure8_shapes() -> Vec<(&'static str, String)> {
+    let text = std::fs::read_to_string(data("figure8.csv")).unwrap();
+    let trailing: String = text.lines().map(|l| format!("{l},\n")).collect();
+    let crlf: String = text
+        .replacen("Duration", "duration", 1)
+        .lines()
+        .map(|l| format!("{l},\r\n\r\n"))
+        .collect();
+    let spaced = format!("\u{feff}{}", text.replace(',', " , "));
+    vec![("trailing", trailing), ("crlf", crlf), ("spaced", spaced)]
+}
+
+/// What `fly` printed after the trajectory line (the tracking error).
+fn tracking_line(o: &Output) -> String {
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{s}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    s.lines()
+        .find(|l| l.starts_with("tracking error"))
+        .unwrap_or_else(|| panic!("{s}"))
+        .to_string()
+}
+
+#[test]
+fn fly_reads_trajectory_files_as_distributed_and_places_them() {
+    let reference = tracking_line(&taco_sim(&["fly", "--trajectory", &data("figure8.csv")]));
+    for (name, text) in figure8_shapes() {
+        let path = tmp(&format!("figure8_{name}.csv"));
+        std::fs::write(&path, text).unwrap();
+        let p = path.to_str().unwrap();
+        assert_eq!(
+            tracking_line(&taco_sim(&["fly", "--trajectory", p])),
+            reference,
+            "{name}"
+        );
+        // Placed 1 m up and flown 1.5× slower: 1.5× as long, and a different flight.
+        let o = taco_sim(&[
+            "fly",
+            "--trajectory",
+            p,
+            "--offset-m",
+            "0.5,-0.5,1",
+            "--time-scale",
+            "1.5",
+        ]);
+        let moved = tracking_line(&o);
+        assert_ne!(moved, reference, "{name}");
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(out.contains("(8.67 s, "), "{out}");
+    }
+    // The offset moves the reference, so the trace starts there (the bundled file starts
+    // 1 m up).
+    let trace = tmp("figure8_up.csv");
+    let fig8 = data("figure8.csv");
+    let o = taco_sim(&[
+        "fly",
+        "--trajectory",
+        &fig8,
+        "--offset-m",
+        "0,0,1",
+        "-o",
+        trace.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let row: Vec<&str> = text.lines().nth(1).unwrap().split(',').collect();
+    let z = header.iter().position(|h| *h == "ref_z").unwrap();
+    assert!(
+        (row[z].parse::<f64>().unwrap() - 2.0).abs() < 1e-9,
+        "{}",
+        row[z]
+    );
+    // Bad placements are refused, naming the flag.
+    for (args, want) in [
+        (&["--offset-m", "0,0"][..], "--offset-m"),
+        (&["--offset-m", "0,nan,1"][..], "--offset-m"),
+        (
+            &["--time-scale", "0.1"][..],
+            "time scale must be in 0.5 ..= 10",
+        ),
+        (
+            &["--time-scale", "0.1", "--vehicles", "2"][..],
+            "time scale",
+        ),
+    ] {
+        let mut a = vec!["fly", "--trajectory", &fig8];
+        a.extend(args);
+        let o = taco_sim(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?}");
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}
+
 #[test]
 fn fly_plot_writes_an_svg() {
     let p = tmp("fly.svg");

@@ -285,3 +285,110 @@ fn server_killed_and_restarted_mid_flight() {
         assert!(st["replies"].as_u64().unwrap() >= 5, "{st}");
     }
 }
+
+/// Replicas: three servers on loopback, one killed (SIGKILL) mid-flight and restarted on its
+/// port. Requests fail over to the others within the same deadline, so no vehicle misses more
+/// than one replanning period or falls back to nominal; the restarted replica takes requests
+/// again. The load test over the same replicas reports per-replica counts.
+#[test]
+fn replicas_fail_over_when_one_is_killed_and_restarted() {
+    let mut servers: Vec<Option<Server>> = (0..3).map(|_| Some(start())).collect();
+    let urls: Vec<String> = servers.iter().map(|s| s.as_ref().unwrap().url()).collect();
+    let killed_addr = servers[1].as_ref().unwrap().addr.to_string();
+    let out = tmp("replicas.json");
+    let traj = figure8();
+    let list = urls.join(",");
+    let mut args = vec![
+        "fly",
+        "--trajectory",
+        &traj,
+        "--vehicles",
+        "3",
+        "--realtime",
+        "--json",
+        out.to_str().unwrap(),
+        "--server",
+        &list,
+    ];
+    args.extend(SMALL_BUDGET);
+    let t0 = Instant::now();
+    let fly = Command::new(env!("CARGO_BIN_EXE_taco-sim"))
+        .args(&args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let sleep_until = |s: f64| {
+        if let Some(d) = Duration::from_secs_f64(s).checked_sub(t0.elapsed()) {
+            std::thread::sleep(d);
+        }
+    };
+    sleep_until(1.8);
+    servers[1] = None; // SIGKILL, then reaped
+    sleep_until(3.0);
+    let _restarted = Restarted::start(&killed_addr);
+    let o = fly.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    assert!(!stderr.contains("falling back to nominal"), "{stderr}");
+    let v = json(&out);
+    for veh in v["vehicles"].as_array().unwrap() {
+        let st = &veh["loop_stats"];
+        assert_eq!(veh["crashed"], false, "{stdout}");
+        assert_eq!(st["fallbacks"], 0, "{st}");
+        let misses = st["late"].as_u64().unwrap()
+            + st["unreachable"].as_u64().unwrap()
+            + st["overloaded"].as_u64().unwrap()
+            + st["rejected"].as_u64().unwrap();
+        assert!(misses <= 1, "{st}\n{stdout}");
+    }
+    let replicas = v["replicas"].as_array().unwrap();
+    assert_eq!(replicas.len(), 3, "{v}");
+    let killed = &replicas[1];
+    assert!(killed["went_down"].as_u64().unwrap() >= 1, "{killed}");
+    assert!(killed["came_back"].as_u64().unwrap() >= 1, "{killed}");
+    assert_eq!(killed["up"], true, "{killed}");
+    for r in replicas {
+        assert!(r["answered"].as_u64().unwrap() > 0, "{r}");
+    }
+    assert!(stdout.contains("replica "), "{stdout}");
+
+    // The load test over the three (the restarted one included): counts per replica.
+    let out = tmp("replicas-load.json");
+    let mut args = vec![
+        "loadtest",
+        "--server",
+        &list,
+        "--vehicles",
+        "30",
+        "--duration-s",
+        "2",
+        "--json",
+        out.to_str().unwrap(),
+    ];
+    args.extend(SMALL_BUDGET);
+    let o = taco_sim(&args);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v = json(&out);
+    assert_eq!(v["sent"], 120, "{stdout}");
+    let per: Vec<u64> = v["replicas"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["answered"].as_u64().unwrap())
+        .collect();
+    assert_eq!(per.len(), 3);
+    assert_eq!(
+        per.iter().sum::<u64>(),
+        v["ok"].as_u64().unwrap(),
+        "{stdout}"
+    );
+    assert!(per.iter().all(|n| *n >= 20), "{per:?}\n{stdout}");
+    assert!(stdout.contains("replica http://"), "{stdout}");
+}

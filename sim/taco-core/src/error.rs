@@ -43,9 +43,46 @@ pub fn finite(field: impl Into<String>, v: f64) -> Result<f64, FieldError> {
     }
 }
 
+/// `X,Y,Z` (three finite numbers, spaces allowed) as a vector; the error names `field`.
+pub fn parse_xyz(field: &str, s: &str) -> Result<[f64; 3], FieldError> {
+    let v = s
+        .split(',')
+        .map(|c| {
+            c.trim()
+                .parse::<f64>()
+                .map_err(|_| FieldError::new(field, format!("`{}` is not a number", c.trim())))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    match v[..] {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
+        _ => Err(FieldError::new(
+            field,
+            format!("expected X,Y,Z (3 finite numbers), got `{s}`"),
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn xyz_vectors() {
+        assert_eq!(
+            parse_xyz("offset_m", " 1, -2.5,0 ").unwrap(),
+            [1.0, -2.5, 0.0]
+        );
+        for (bad, why) in [
+            ("1,2", "expected X,Y,Z"),
+            ("1,2,3,4", "expected X,Y,Z"),
+            ("1,x,3", "`x` is not a number"),
+            ("1,inf,3", "expected X,Y,Z"),
+        ] {
+            let e = parse_xyz("offset_m", bad).unwrap_err();
+            assert_eq!(e.field, "offset_m");
+            assert!(e.msg.contains(why), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn prefixes_join_paths() {

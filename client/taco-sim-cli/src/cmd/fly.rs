@@ -3,13 +3,13 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use taco_core::Gains;
 use taco_eval::fly::{FlyOutcome, FlySpec, fly};
 use taco_gain_loop::gain_loop::{GainLoop, Pacing};
-use taco_gain_loop::grpc::{GrpcTuner, check_target, normalize_url};
+use taco_gain_loop::grpc::{check_target, normalize_url};
+use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet, ReplicaStats};
 use taco_sim::datagen::{DatagenConfig, group_trajectory};
 use taco_sim::dynamics::{Model, VehicleState};
 use taco_sim::params::VehicleParams;
@@ -21,9 +21,19 @@ use crate::args::{BudgetArgs, LoopArgs};
 
 #[derive(clap::Args)]
 pub struct FlyArgs {
-    /// Piecewise-polynomial CSV (duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7).
+    /// Piecewise-polynomial CSV (duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7), as
+    /// uav_trajectories / Crazyswarm write it.
     #[arg(long, default_value = "sim/data/figure8.csv")]
     trajectory: PathBuf,
+    /// Added to every position of --trajectory, m: X,Y,Z (those files start at the origin;
+    /// e.g. 0,0,1 flies it 1 m up).
+    #[arg(long, value_parser = parse_offset, default_value = "0,0,0", allow_hyphen_values = true,
+          conflicts_with = "random_trajectories")]
+    offset_m: [f64; 3],
+    /// Stretches --trajectory in time (Crazyswarm's timescale: 2 flies it half as fast),
+    /// 0.5 ..= 10.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "random_trajectories")]
+    time_scale: f64,
     /// Instead of --trajectory: vehicle i flies trajectory i of the dataset distribution
     /// (`datagen`'s mix of MinSnap, random polynomials and ZigZag) with this seed.
     #[arg(long, conflicts_with = "trajectory")]
@@ -41,9 +51,11 @@ pub struct FlyArgs {
     /// Vehicles flown at once (in one batch, in lockstep).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     vehicles: u64,
-    /// Gain server (taco-server), e.g. http://127.0.0.1:50051.
-    #[arg(long)]
-    server: Option<String>,
+    /// Gain server (taco-server), e.g. http://127.0.0.1:50051. Several replicas: a
+    /// comma-separated list or the flag repeated; requests are balanced over the replicas that
+    /// are up and fail over within the deadline (see taco_gain_loop::replicas).
+    #[arg(long, value_delimiter = ',')]
+    server: Vec<String>,
     #[command(flatten)]
     gain_loop: LoopArgs,
     /// Pace the simulation at the wall clock (default: lockstep, the simulated clock stops
@@ -70,8 +82,20 @@ pub struct FlyArgs {
     allow_remote: bool,
 }
 
+fn parse_offset(s: &str) -> Result<[f64; 3], String> {
+    taco_core::error::parse_xyz("--offset-m", s).map_err(|e| e.msg)
+}
+
+/// The --trajectory CSV, moved by --offset-m and stretched by --time-scale.
+fn read_csv(path: &Path, offset_m: [f64; 3], time_scale: f64) -> Result<PiecewisePolynomial> {
+    PiecewisePolynomial::from_csv_path(path)
+        .with_context(|| format!("reading trajectory {}", path.display()))?
+        .shifted_scaled(offset_m, time_scale)
+        .context("--offset-m / --time-scale")
+}
+
 pub fn run(a: FlyArgs) -> Result<()> {
-    if a.server.is_some()
+    if !a.server.is_empty()
         || a.vehicles > 1
         || a.random_trajectories.is_some()
         || a.json.is_some()
@@ -87,6 +111,8 @@ pub fn run(a: FlyArgs) -> Result<()> {
 fn fly_one(a: FlyArgs) -> Result<()> {
     let FlyArgs {
         trajectory,
+        offset_m,
+        time_scale,
         gains,
         preset,
         output,
@@ -95,8 +121,7 @@ fn fly_one(a: FlyArgs) -> Result<()> {
     let gains = gains.unwrap_or(Gains::NOMINAL);
     let params =
         VehicleParams::preset(&preset).with_context(|| format!("unknown --preset `{preset}`"))?;
-    let poly = PiecewisePolynomial::from_csv_path(&trajectory)
-        .with_context(|| format!("reading trajectory {}", trajectory.display()))?;
+    let poly = read_csv(&trajectory, offset_m, time_scale)?;
     let pieces = poly.num_segments();
     let traj = Arc::new(AnyTrajectory::Piecewise(poly));
     let duration = traj
@@ -166,7 +191,7 @@ fn indexed(path: &Path, i: usize) -> PathBuf {
 fn fly_many(a: FlyArgs) -> Result<()> {
     let vehicles = a.vehicles as usize;
     let realtime = a.realtime.then_some(a.speed);
-    if let Some(url) = &a.server {
+    for url in &a.server {
         check_target(url, a.allow_remote)?;
     }
     let gains = a.gains.unwrap_or(Gains::NOMINAL);
@@ -188,8 +213,7 @@ fn fly_many(a: FlyArgs) -> Result<()> {
             )
         }
         None => {
-            let poly = PiecewisePolynomial::from_csv_path(&a.trajectory)
-                .with_context(|| format!("reading trajectory {}", a.trajectory.display()))?;
+            let poly = read_csv(&a.trajectory, a.offset_m, a.time_scale)?;
             let what = format!(
                 "trajectory {} ({:.2} s, {} pieces)",
                 a.trajectory.display(),
@@ -218,32 +242,31 @@ fn fly_many(a: FlyArgs) -> Result<()> {
     {
         bail!("--speed must be > 0");
     }
-    let outcome: FlyOutcome = match &a.server {
-        None => {
+    let mut replica_stats = None;
+    let outcome: FlyOutcome = match &a.server[..] {
+        [] => {
             println!(
                 "{what}, {} vehicles, gains {:?}",
                 vehicles,
                 gains.to_array()
             );
-            fly::<GrpcTuner>(&spec, None)
+            fly::<ReplicaSet>(&spec, None)
         }
-        Some(url) => {
-            let url = normalize_url(url);
+        urls => {
+            let urls: Vec<String> = urls.iter().map(|u| normalize_url(u)).collect();
             let cfg = a.gain_loop.config()?;
             let rt = runtime()?;
-            let tuner = {
+            let tuner = Arc::new({
                 let _guard = rt.enter();
-                GrpcTuner::connect_lazy(&url, Duration::from_secs(1))
-                    .map_err(anyhow::Error::msg)?
-                    .with_budget(a.budget.budget())
-            };
+                ReplicaSet::connect_lazy(&urls, a.budget.budget(), ReplicaOptions::default())?
+            });
             let pacing = if realtime.is_some() {
                 Pacing::Realtime
             } else {
                 Pacing::Lockstep
             };
             let mut gl = GainLoop::new(
-                Arc::new(tuner),
+                tuner.clone(),
                 rt.handle().clone(),
                 pacing,
                 &cfg,
@@ -253,9 +276,10 @@ fn fly_many(a: FlyArgs) -> Result<()> {
             )
             .map_err(anyhow::Error::msg)?;
             println!(
-                "{what}, {} vehicles, start gains {:?}, tuned by {url} every {} s (deadline {} ms, nominal after {} consecutive misses, {})",
+                "{what}, {} vehicles, start gains {:?}, tuned by {} every {} s (deadline {} ms, nominal after {} consecutive misses, {})",
                 vehicles,
                 gains.to_array(),
+                urls.join(", "),
                 cfg.replan_period_s,
                 cfg.deadline_s * 1e3,
                 cfg.max_misses,
@@ -264,7 +288,9 @@ fn fly_many(a: FlyArgs) -> Result<()> {
                     None => "lockstep".into(),
                 }
             );
-            fly(&spec, Some(&mut gl))
+            let outcome = fly(&spec, Some(&mut gl));
+            replica_stats = Some(tuner.stats());
+            outcome
         }
     };
     let n = outcome.vehicles.len();
@@ -296,7 +322,7 @@ fn fly_many(a: FlyArgs) -> Result<()> {
     print!(
         "all {n} vehicles: mean tracking error {mean:.4} m, worst max {worst:.4} m, {crashed} crashed"
     );
-    if a.server.is_some() {
+    if !a.server.is_empty() {
         print!(
             "; requests {}, applied {}, misses {}, fallbacks to nominal {} ({:.2} s wall)",
             total.requests,
@@ -307,6 +333,33 @@ fn fly_many(a: FlyArgs) -> Result<()> {
         );
     }
     println!();
+    if !a.server.is_empty() {
+        // The same vehicles on the start gains without the server, for comparison.
+        let fixed = fly::<ReplicaSet>(
+            &FlySpec {
+                record_traces: false,
+                realtime_speed: None,
+                ..spec.clone()
+            },
+            None,
+        );
+        let fixed_mean =
+            fixed.vehicles.iter().map(|v| v.mean_err_m).sum::<f64>() / fixed.vehicles.len() as f64;
+        let fixed_crashed = fixed.vehicles.iter().filter(|v| v.crashed).count();
+        println!(
+            "fixed gains {:?} (no server): mean tracking error {fixed_mean:.4} m, {fixed_crashed} crashed → TACO {mean:.4} m ({:+.1} %)",
+            gains.to_array(),
+            100.0 * (mean / fixed_mean - 1.0)
+        );
+    }
+    if let Some(rs) = replica_stats.as_ref().filter(|r| r.len() > 1) {
+        for r in rs {
+            println!(
+                "  replica {}: answered {}, failed {}, went down {}×, came back {}×",
+                r.url, r.answered, r.failed, r.went_down, r.came_back
+            );
+        }
+    }
     if let Some(out) = &a.output {
         for v in &outcome.vehicles {
             let path = if n == 1 {
@@ -337,7 +390,7 @@ fn fly_many(a: FlyArgs) -> Result<()> {
             let title = format!(
                 "vehicle {} — {} gains",
                 v.vehicle,
-                if a.server.is_some() { "TACO" } else { "fixed" }
+                if a.server.is_empty() { "fixed" } else { "TACO" }
             );
             taco_eval::plot::flight_svg(&path, &title, v, &gains, &outcome.gain_changes)
                 .map_err(anyhow::Error::msg)?;
@@ -368,7 +421,21 @@ fn fly_many(a: FlyArgs) -> Result<()> {
         std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?;
     }
     if let Some(p) = &a.json {
-        write_json(p, &outcome)?;
+        #[derive(serde::Serialize)]
+        struct Report<'a> {
+            #[serde(flatten)]
+            outcome: &'a FlyOutcome,
+            /// Per server replica (with --server).
+            #[serde(skip_serializing_if = "Option::is_none")]
+            replicas: Option<&'a [ReplicaStats]>,
+        }
+        write_json(
+            p,
+            &Report {
+                outcome: &outcome,
+                replicas: replica_stats.as_deref(),
+            },
+        )?;
     }
     if crashed > 0 {
         std::process::exit(2);

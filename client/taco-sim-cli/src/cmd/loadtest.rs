@@ -16,9 +16,11 @@ use crate::queries::QueryPool;
 
 #[derive(clap::Args)]
 pub struct LoadtestArgs {
-    /// Gain server, e.g. http://127.0.0.1:50051 (loopback unless --allow-remote).
-    #[arg(long)]
-    server: String,
+    /// Gain server, e.g. http://127.0.0.1:50051 (loopback unless --allow-remote). Several
+    /// replicas: comma-separated or the flag repeated (balanced, failed over, counted per
+    /// replica).
+    #[arg(long, value_delimiter = ',', required = true)]
+    server: Vec<String>,
     #[arg(long, default_value_t = 100)]
     vehicles: usize,
     /// Requests per second and vehicle.
@@ -29,15 +31,16 @@ pub struct LoadtestArgs {
     /// Per-request deadline (default: the replanning period, 1 / rate).
     #[arg(long)]
     deadline_ms: Option<f64>,
-    /// HTTP/2 connections shared by the vehicles (default: one per 100 vehicles, ≤ 64).
+    /// HTTP/2 connections per replica, shared by the vehicles (default: one per 100 vehicles
+    /// of the replica's share, ≤ 64).
     #[arg(long)]
     connections: Option<usize>,
     /// Seed of the phases and of the simulated flights the requests replay.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// The server's pid, to report its CPU time.
-    #[arg(long)]
-    server_pid: Option<u32>,
+    /// The server's pid, to report its CPU time (several: comma-separated, summed).
+    #[arg(long, value_delimiter = ',')]
+    server_pid: Vec<u32>,
     #[command(flatten)]
     budget: BudgetArgs,
     /// Write the numbers as JSON here.
@@ -82,17 +85,20 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         json,
         allow_remote,
     } = a;
-    check_target(&server, allow_remote)?;
+    for url in &server {
+        check_target(url, allow_remote)?;
+    }
     let cfg = LoadtestConfig {
-        url: normalize_url(&server),
+        urls: server.iter().map(|u| normalize_url(u)).collect(),
         vehicles,
         rate_hz,
         duration_s,
         deadline: Duration::try_from_secs_f64(deadline_ms.map_or(1.0 / rate_hz, |ms| ms / 1e3))
             .context("--deadline-ms")?,
-        connections: connections.unwrap_or_else(|| default_connections(vehicles)),
+        connections: connections
+            .unwrap_or_else(|| default_connections(vehicles.div_ceil(server.len().max(1)))),
         seed,
-        server_pid,
+        server_pids: server_pid,
         budget: budget.budget(),
     };
     cfg.validate().map_err(anyhow::Error::msg)?;

@@ -153,7 +153,9 @@ pub use minsnap::{
     MIN_WAYPOINT_SPACING_M, MinSnap, MinSnapError, normalised_coefficients, null_space_basis,
     piecewise_from_normalised, sample_matrix_on,
 };
-pub use piecewise::{CsvError, PiecewiseError, PiecewisePolynomial, Poly7, SegmentCoeffs};
+pub use piecewise::{
+    CsvError, PiecewiseError, PiecewisePolynomial, Poly7, SegmentCoeffs, TIME_SCALE_RANGE,
+};
 pub use random_poly::{RandomPolynomial, sample_null_space_coords};
 pub use sampler::{SamplerError, WaypointSampler};
 pub use zigzag::{ZigZag, ZigZagConfig, ZigZagError};

@@ -86,7 +86,15 @@ pub enum PiecewiseError {
     },
     #[error("split time {t_s} s is not inside the trajectory (0, {duration_s}) s")]
     SplitOutside { t_s: f64, duration_s: f64 },
+    #[error("time scale must be in 0.5 ..= 10, got {time_scale}")]
+    BadTimeScale { time_scale: f64 },
+    #[error("offset {offset_world_m:?} m is not finite")]
+    BadOffset { offset_world_m: [f64; 3] },
 }
+
+/// The time scales [`PiecewisePolynomial::shifted_scaled`] accepts (Crazyswarm's `timescale`:
+/// 2 flies a trajectory half as fast).
+pub const TIME_SCALE_RANGE: std::ops::RangeInclusive<f64> = 0.5..=10.0;
 
 /// Splits closer than this to a knot split at the knot, s.
 const SPLIT_SNAP_S: f64 = 1e-9;
@@ -284,6 +292,41 @@ impl PiecewisePolynomial {
         let mut c = self.coeffs.clone();
         c.extend_from_slice(&next.coeffs);
         Self::new(d, c).expect("both parts are valid")
+    }
+
+    /// p'(t) = p(t / s) + offset: the trajectory moved by `offset_world_m` (x, y, z; yaw kept)
+    /// and stretched in time by `time_scale` s (coefficient j of every piece divided by s^j,
+    /// durations times s). uav_trajectories / Crazyswarm files start at the origin; this is
+    /// how a user places and slows them.
+    pub fn shifted_scaled(
+        &self,
+        offset_world_m: [f64; 3],
+        time_scale: f64,
+    ) -> Result<Self, PiecewiseError> {
+        if !(time_scale.is_finite() && TIME_SCALE_RANGE.contains(&time_scale)) {
+            return Err(PiecewiseError::BadTimeScale { time_scale });
+        }
+        if !offset_world_m.iter().all(|v| v.is_finite()) {
+            return Err(PiecewiseError::BadOffset { offset_world_m });
+        }
+        let coeffs = self
+            .coeffs
+            .iter()
+            .map(|seg| {
+                let mut c = *seg;
+                for (axis, poly) in c.iter_mut().enumerate() {
+                    for (j, cj) in poly.iter_mut().enumerate() {
+                        *cj /= time_scale.powi(j as i32);
+                    }
+                    if axis < 3 {
+                        poly[0] += offset_world_m[axis];
+                    }
+                }
+                c
+            })
+            .collect();
+        let durations = self.durations_s.iter().map(|d| d * time_scale).collect();
+        Self::new(durations, coeffs)
     }
 
     /// Number of polynomial pieces.
@@ -498,6 +541,44 @@ impl Trajectory for PiecewisePolynomial {
 #[cfg(test)]
 #[allow(clippy::needless_range_loop)] // per-axis indexing reads more clearly in tests
 mod tests {
+    #[test]
+    fn shifted_scaled_moves_and_slows() {
+        let p = PiecewisePolynomial::new(
+            vec![1.0, 2.0],
+            vec![
+                {
+                    let mut c = [[0.0; 8]; 4];
+                    c[0] = [0.1, 0.5, 0.2, 0.0, 0.0, 0.0, 0.0, 0.3];
+                    c[2][2] = 0.7;
+                    c[3][1] = 0.2;
+                    c
+                },
+                [[0.4, -0.1, 0.05, 0.0, 0.0, 0.0, 0.0, 0.0]; 4],
+            ],
+        )
+        .unwrap();
+        let off = [0.5, -0.5, 1.0];
+        let q = p.shifted_scaled(off, 2.0).unwrap();
+        assert_eq!(q.durations_s(), &[2.0, 4.0]);
+        for t in [0.0, 0.3, 0.99, 1.5, 2.9] {
+            let (a, b) = (p.eval(t), q.eval(2.0 * t));
+            for k in 0..3 {
+                assert!((b.pos_world_m[k] - a.pos_world_m[k] - off[k]).abs() < 1e-12);
+                assert!((b.vel_world_m_s[k] - 0.5 * a.vel_world_m_s[k]).abs() < 1e-12);
+            }
+            assert!((b.yaw_rad - a.yaw_rad).abs() < 1e-12);
+        }
+        assert_eq!(p.shifted_scaled([0.0; 3], 1.0).unwrap(), p);
+        for s in [0.1, 11.0, f64::NAN] {
+            let e = p.shifted_scaled(off, s).unwrap_err();
+            assert!(matches!(e, PiecewiseError::BadTimeScale { .. }), "{e}");
+        }
+        let e = p
+            .shifted_scaled([0.0, f64::INFINITY, 0.0], 1.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("not finite"), "{e}");
+    }
+
     use super::*;
     use proptest::prelude::*;
 
