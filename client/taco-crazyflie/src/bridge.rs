@@ -8,6 +8,7 @@ use std::sync::atomic::AtomicBool;
 use taco_core::BudgetRequest;
 use taco_core::Gains;
 use taco_gain_loop::gain_loop::GainLoop;
+use taco_gain_loop::grpc::ClientSecurity;
 use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet};
 use taco_gain_loop::scheduler::SchedulerConfig;
 
@@ -16,13 +17,21 @@ use crate::error::BridgeError;
 use crate::mission::{Mission, MissionReport, PoseSlot, run};
 use crate::vehicle::Vehicle;
 
-/// The gain loop for one vehicle `id` asking the server replicas at `urls` (one or more,
-/// balanced and failed over by [`ReplicaSet`]; lazily connected, so an unreachable server is a
-/// miss, not an error), paced by `clock`, first tick at the clock's now. Fails on a `url` that
-/// is not a URL ([`BridgeError::GainLoop`]) or an invalid `cfg` ([`BridgeError::Invalid`]).
+/// Where a vehicle's gains come from: the server replicas (one or more, balanced and failed
+/// over by [`ReplicaSet`]), their TLS roots and token, and the search budget asked for.
+#[derive(Debug, Clone, Default)]
+pub struct ServerSpec {
+    pub urls: Vec<String>,
+    pub security: ClientSecurity,
+    pub budget: Option<BudgetRequest>,
+}
+
+/// The gain loop for one vehicle `id` asking `server` (lazily connected, so an unreachable
+/// server is a miss, not an error), paced by `clock`, first tick at the clock's now. Fails on a
+/// URL that is not one ([`BridgeError::GainLoop`]) or an invalid `cfg`
+/// ([`BridgeError::Invalid`]).
 pub fn gain_loop(
-    urls: &[String],
-    budget: Option<BudgetRequest>,
+    server: &ServerSpec,
     cfg: &SchedulerConfig,
     rt: &tokio::runtime::Handle,
     clock: &dyn Clock,
@@ -30,7 +39,14 @@ pub fn gain_loop(
     initial: Gains,
 ) -> Result<GainLoop<ReplicaSet>, BridgeError> {
     let _guard = rt.enter();
-    let tuner = ReplicaSet::connect_lazy(urls, budget, ReplicaOptions::default())?;
+    let tuner = ReplicaSet::connect_lazy(
+        &server.urls,
+        server.budget,
+        ReplicaOptions {
+            security: server.security.clone(),
+            ..Default::default()
+        },
+    )?;
     Ok(GainLoop::new(
         Arc::new(tuner),
         rt.clone(),

@@ -17,7 +17,7 @@ use taco_gain_loop::stats::Summary;
 use taco_sim::traj::{AnyTrajectory, Trajectory};
 
 use taco_crazyflie::BridgeError;
-use taco_crazyflie::bridge::{fly_on_control_thread, gain_loop};
+use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
 use taco_crazyflie::clock::{Clock, VirtualClock, WallClock};
 use taco_crazyflie::crazyflie::{CrazyflieConfig, CrazyflieVehicle, validate_uri};
 use taco_crazyflie::mission::{
@@ -54,6 +54,12 @@ struct Cli {
     /// Allow a non-loopback server.
     #[arg(long)]
     allow_remote: bool,
+    /// PEM root certificate(s) of the server's TLS certificate (--server URLs then https://).
+    #[arg(long, env = "TACO_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// File whose first line is the server's bearer token (its --auth-token-file).
+    #[arg(long, env = "TACO_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
     /// uav_trajectories / Crazyswarm CSV (8 pieces of degree-7 polynomials per row).
     #[arg(long)]
     trajectory: Option<PathBuf>,
@@ -248,6 +254,10 @@ fn real_main(cli: Cli) -> Result<i32> {
     for url in &cli.server {
         check_target(url, cli.allow_remote)?;
     }
+    let security = taco_gain_loop::grpc::ClientSecurity::from_files(
+        cli.tls_ca.as_deref(),
+        cli.token_file.as_deref(),
+    )?;
     let sched = scheduler_config(&cli)?;
     let traj = Arc::new(trajectory(&cli)?);
     let mass = if cli.sim { 0.03 } else { cli.mass_kg };
@@ -321,8 +331,11 @@ fn real_main(cli: Cli) -> Result<i32> {
         (!cli.server.is_empty())
             .then(|| {
                 gain_loop(
-                    &cli.server,
-                    budget(&cli),
+                    &ServerSpec {
+                        urls: cli.server.clone(),
+                        security: security.clone(),
+                        budget: budget(&cli),
+                    },
                     &sched,
                     rt.handle(),
                     clock,

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use taco_core::BudgetRequest;
 use taco_core::Gains;
-use taco_crazyflie::bridge::{fly_on_control_thread, gain_loop};
+use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
 use taco_crazyflie::clock::{VirtualClock, WallClock};
 use taco_crazyflie::mission::{Mission, MissionConfig, MissionReport, Outcome, run};
 use taco_crazyflie::sim_vehicle::{
@@ -123,8 +123,11 @@ fn fly(url: Option<&str>, traj: AnyTrajectory, sched: SchedulerConfig, at: Vec<A
     let m = mission(traj);
     let gl = url.map(|u| {
         gain_loop(
-            &[u.to_string()],
-            budget(),
+            &ServerSpec {
+                urls: vec![u.to_string()],
+                budget: budget(),
+                ..Default::default()
+            },
             &sched,
             rt.handle(),
             &*clock,

@@ -10,7 +10,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use taco_core::Gains;
-use taco_crazyflie::bridge::{fly_on_control_thread, gain_loop};
+use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
 use taco_crazyflie::clock::WallClock;
 use taco_crazyflie::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
 use taco_crazyflie::mission::{Mission, MissionConfig, Outcome};
@@ -41,8 +41,10 @@ fn short_hop_on_a_real_crazyflie() {
     let clock = WallClock::new();
     let gl = std::env::var("TACO_SERVER_URL").ok().map(|u| {
         gain_loop(
-            std::slice::from_ref(&u),
-            None,
+            &ServerSpec {
+                urls: vec![u.clone()],
+                ..Default::default()
+            },
             &SchedulerConfig::default(),
             rt.handle(),
             &clock,

@@ -14,6 +14,12 @@ pub enum GainLoopError {
     /// A server address that is not a usable URL.
     #[error("`{url}`: {reason}")]
     BadUrl { url: String, reason: String },
+    /// A file the client needs (TLS roots, token) could not be read.
+    #[error("reading {}: {source}", path.display())]
+    Read {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
     /// A server that could not be connected to.
     #[error("cannot connect to `{url}`: {reason}")]
     Unreachable { url: String, reason: String },

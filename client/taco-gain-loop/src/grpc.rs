@@ -11,7 +11,8 @@ use taco_proto::pb;
 use taco_proto::pb::gain_tuner_client::GainTunerClient;
 use taco_sim::dynamics::VehicleState;
 use taco_sim::traj::PiecewisePolynomial;
-use tonic::transport::{Channel, Endpoint, Uri};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Uri};
 
 use crate::error::GainLoopError;
 use crate::scheduler::Failure;
@@ -100,12 +101,68 @@ impl CallError {
     }
 }
 
+/// How a client reaches a server that is not on plain loopback: TLS with the given roots
+/// (the URL must then be `https://`) and the server's bearer token (`--auth-token-file` there).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ClientSecurity {
+    /// PEM root certificate(s) the server's certificate must chain to.
+    pub tls_ca_pem: Option<Vec<u8>>,
+    /// Sent as `authorization: Bearer <token>` on every GainTuner call.
+    pub token: Option<String>,
+}
+
+impl ClientSecurity {
+    /// From a PEM file of roots and a file whose first line is the token (as the server reads
+    /// its `--auth-token-file`); either may be absent.
+    pub fn from_files(
+        tls_ca: Option<&std::path::Path>,
+        token_file: Option<&std::path::Path>,
+    ) -> Result<Self, GainLoopError> {
+        let read = |p: &std::path::Path| {
+            std::fs::read(p).map_err(|source| GainLoopError::Read {
+                path: p.to_path_buf(),
+                source,
+            })
+        };
+        let tls_ca_pem = tls_ca.map(read).transpose()?;
+        let token = match token_file {
+            None => None,
+            Some(p) => {
+                let text = String::from_utf8_lossy(&read(p)?).into_owned();
+                let t = text.lines().next().unwrap_or("").trim().to_string();
+                if t.is_empty() {
+                    return Err(taco_core::FieldError::new(
+                        "token_file",
+                        format!("{}: the first line is empty", p.display()),
+                    )
+                    .into());
+                }
+                Some(t)
+            }
+        };
+        Ok(Self { tls_ca_pem, token })
+    }
+
+    /// The `authorization` header value, checked.
+    fn header(&self) -> Result<Option<MetadataValue<Ascii>>, GainLoopError> {
+        self.token
+            .as_ref()
+            .map(|t| {
+                MetadataValue::try_from(format!("Bearer {t}")).map_err(|_| {
+                    taco_core::FieldError::new("token", "must be printable ASCII").into()
+                })
+            })
+            .transpose()
+    }
+}
+
 /// A `GainTuner` client asking for one vehicle's gains per call.
 #[derive(Debug, Clone)]
 pub struct GrpcTuner {
     client: GainTunerClient<Channel>,
     channel: Channel,
     budget: Option<pb::SearchBudget>,
+    authorization: Option<MetadataValue<Ascii>>,
 }
 
 /// A budget as the wire sends it (`None`: the server's default).
@@ -117,9 +174,23 @@ impl GrpcTuner {
     /// A client for `url` that connects on first use (and reconnects after failures). Must be
     /// called inside a tokio runtime.
     pub fn connect_lazy(url: &str, connect_timeout: Duration) -> Result<Self, GainLoopError> {
-        Ok(Self::from_channel(
-            endpoint(url, connect_timeout)?.connect_lazy(),
-        ))
+        Self::connect_lazy_with(url, connect_timeout, &ClientSecurity::default())
+    }
+
+    /// [`Self::connect_lazy`] with TLS and a token.
+    pub fn connect_lazy_with(
+        url: &str,
+        connect_timeout: Duration,
+        security: &ClientSecurity,
+    ) -> Result<Self, GainLoopError> {
+        Self::from_channel(secure_endpoint(url, connect_timeout, security)?.connect_lazy())
+            .with_security(security)
+    }
+
+    /// Sends `security`'s token on every GainTuner call (the channel's TLS is the endpoint's).
+    pub fn with_security(mut self, security: &ClientSecurity) -> Result<Self, GainLoopError> {
+        self.authorization = security.header()?;
+        Ok(self)
     }
 
     pub fn from_channel(channel: Channel) -> Self {
@@ -127,6 +198,7 @@ impl GrpcTuner {
             client: GainTunerClient::new(channel.clone()),
             channel,
             budget: None,
+            authorization: None,
         }
     }
 
@@ -149,6 +221,7 @@ impl GrpcTuner {
             seed: None,
         });
         req.set_timeout(timeout);
+        self.authorize(&mut req);
         let mut client = self.client.clone();
         match tokio::time::timeout(timeout, client.optimize_gains(req)).await {
             Err(_) => Err(CallError::Timeout),
@@ -210,6 +283,7 @@ impl GrpcTuner {
             seed: call.seed,
         });
         req.set_timeout(timeout);
+        self.authorize(&mut req);
         let mut client = self.client.clone();
         let r = match tokio::time::timeout(timeout, client.adapt_trajectory(req)).await {
             Err(_) => return Err(CallError::Timeout.into()),
@@ -240,6 +314,38 @@ impl GrpcTuner {
     }
 }
 
+/// [`endpoint`] with TLS where `security` has roots: then the URL must be `https://`, and an
+/// `https://` URL needs roots.
+pub fn secure_endpoint(
+    url: &str,
+    connect_timeout: Duration,
+    security: &ClientSecurity,
+) -> Result<Endpoint, GainLoopError> {
+    let ep = endpoint(url, connect_timeout)?;
+    let https = ep.uri().scheme_str() == Some("https");
+    let bad = |reason: &str| GainLoopError::BadUrl {
+        url: url.to_string(),
+        reason: reason.to_string(),
+    };
+    match (&security.tls_ca_pem, https) {
+        (None, false) => Ok(ep),
+        (None, true) => Err(bad(
+            "https:// needs the server's root certificate (--tls-ca)",
+        )),
+        (Some(_), false) => Err(bad("--tls-ca needs an https:// URL")),
+        (Some(pem), true) => {
+            let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem));
+            if let Some(host) = ep.uri().host() {
+                tls = tls.domain_name(host.trim_start_matches('[').trim_end_matches(']'));
+            }
+            ep.tls_config(tls).map_err(|e| GainLoopError::BadUrl {
+                url: url.to_string(),
+                reason: format!("TLS: {e}"),
+            })
+        }
+    }
+}
+
 /// An endpoint for `url` with the client's transport settings.
 pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, GainLoopError> {
     let url = normalize_url(url);
@@ -254,6 +360,14 @@ pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, GainLo
         })?
         .connect_timeout(connect_timeout)
         .tcp_nodelay(true))
+}
+
+impl GrpcTuner {
+    fn authorize<T>(&self, req: &mut tonic::Request<T>) {
+        if let Some(v) = &self.authorization {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+    }
 }
 
 /// The service name the server's grpc.health.v1 reports for the tuner.
@@ -416,6 +530,35 @@ mod tests {
             ),
             "{e:?}"
         );
+    }
+
+    #[test]
+    fn security_files_and_urls() {
+        let dir = std::env::temp_dir().join(format!("taco-gl-sec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (tok, empty) = (dir.join("tok"), dir.join("empty"));
+        std::fs::write(&tok, "  abc  \nignored\n").unwrap();
+        std::fs::write(&empty, "\n").unwrap();
+        let s = ClientSecurity::from_files(None, Some(&tok)).unwrap();
+        assert_eq!(s.token.as_deref(), Some("abc"));
+        let e = ClientSecurity::from_files(None, Some(&empty)).unwrap_err();
+        assert!(e.to_string().starts_with("token_file: "), "{e}");
+        let e = ClientSecurity::from_files(Some(&dir.join("nope.pem")), None).unwrap_err();
+        assert!(matches!(e, GainLoopError::Read { .. }), "{e:?}");
+        let bad = ClientSecurity {
+            token: Some("a\nb".into()),
+            ..Default::default()
+        };
+        assert!(bad.header().is_err());
+        let t = Duration::from_secs(1);
+        let tls = ClientSecurity {
+            tls_ca_pem: Some(b"not checked until the handshake".to_vec()),
+            token: None,
+        };
+        assert!(secure_endpoint("http://127.0.0.1:1", t, &tls).is_err());
+        assert!(secure_endpoint("https://localhost:1", t, &ClientSecurity::default()).is_err());
+        assert!(secure_endpoint("http://127.0.0.1:1", t, &ClientSecurity::default()).is_ok());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

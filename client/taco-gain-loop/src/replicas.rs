@@ -24,13 +24,14 @@ use taco_core::BudgetRequest;
 
 use crate::error::GainLoopError;
 use crate::grpc::{
-    CallError, GrpcTuner, classify, endpoint, query_to_pb, reply_from_pb, tune_error,
+    CallError, ClientSecurity, GrpcTuner, classify, query_to_pb, reply_from_pb, secure_endpoint,
+    tune_error,
 };
 use crate::scheduler::Failure;
 use crate::tuner::{TuneError, TuneReply, TuneRequest, Tuner};
 
 /// How a [`ReplicaSet`] connects and watches.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ReplicaOptions {
     pub connect_timeout: Duration,
     /// Period of the health checks (only with more than one replica).
@@ -40,6 +41,8 @@ pub struct ReplicaOptions {
     /// Share of the time left that an attempt gets while other replicas remain to be tried
     /// (the last attempt gets all of it).
     pub attempt_share: f64,
+    /// TLS roots and token, the same for every replica.
+    pub security: ClientSecurity,
 }
 
 impl Default for ReplicaOptions {
@@ -49,6 +52,7 @@ impl Default for ReplicaOptions {
             health_period: Duration::from_millis(250),
             connections: 1,
             attempt_share: 0.6,
+            security: ClientSecurity::default(),
         }
     }
 }
@@ -185,7 +189,7 @@ impl ReplicaSet {
         for url in urls {
             let conns = (0..options.connections)
                 .map(|_| {
-                    GrpcTuner::connect_lazy(url, options.connect_timeout)
+                    GrpcTuner::connect_lazy_with(url, options.connect_timeout, &options.security)
                         .map(|t| t.with_budget(budget))
                 })
                 .collect::<Result<Vec<_>, _>>()?;
@@ -210,7 +214,7 @@ impl ReplicaSet {
         for url in urls {
             let mut conns = Vec::with_capacity(options.connections);
             for _ in 0..options.connections {
-                let ch = endpoint(url, options.connect_timeout)?
+                let ch = secure_endpoint(url, options.connect_timeout, &options.security)?
                     .connect()
                     .await
                     .map_err(|e| GainLoopError::Unreachable {
@@ -220,7 +224,11 @@ impl ReplicaSet {
                             None => e.to_string(),
                         },
                     })?;
-                conns.push(GrpcTuner::from_channel(ch).with_budget(budget));
+                conns.push(
+                    GrpcTuner::from_channel(ch)
+                        .with_budget(budget)
+                        .with_security(&options.security)?,
+                );
             }
             replicas.push(Replica::new(
                 crate::grpc::normalize_url(url),

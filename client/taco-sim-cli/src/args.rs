@@ -33,6 +33,28 @@ impl From<IntegratorArg> for Integrator {
     }
 }
 
+/// TLS and the bearer token, for a server started with --tls-cert/--tls-key and
+/// --auth-token-file (see docs/deploy.md).
+#[derive(clap::Args, Clone)]
+pub struct SecurityArgs {
+    /// PEM root certificate(s) the server's TLS certificate chains to; the --server URLs must
+    /// then be https://.
+    #[arg(long, env = "TACO_TLS_CA")]
+    pub tls_ca: Option<std::path::PathBuf>,
+    /// File whose first line is the server's bearer token (its --auth-token-file).
+    #[arg(long, env = "TACO_TOKEN_FILE")]
+    pub token_file: Option<std::path::PathBuf>,
+}
+
+impl SecurityArgs {
+    pub fn security(&self) -> Result<taco_gain_loop::grpc::ClientSecurity> {
+        Ok(taco_gain_loop::grpc::ClientSecurity::from_files(
+            self.tls_ca.as_deref(),
+            self.token_file.as_deref(),
+        )?)
+    }
+}
+
 /// The gain-scheduling loop's settings.
 #[derive(clap::Args, Clone, Copy)]
 pub struct LoopArgs {

@@ -18,7 +18,7 @@ use taco_core::BudgetRequest;
 use tokio::time::Instant;
 
 use crate::queries::QueryPool;
-use taco_gain_loop::grpc::{GrpcTuner, query_to_pb};
+use taco_gain_loop::grpc::{ClientSecurity, GrpcTuner, query_to_pb};
 use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet, ReplicaStats};
 use taco_gain_loop::stats::{Summary, cpu_seconds};
 
@@ -37,6 +37,8 @@ pub struct LoadtestConfig {
     /// The servers' pids, to report their CPU time (same machine only).
     pub server_pids: Vec<u32>,
     pub budget: Option<BudgetRequest>,
+    /// TLS roots and token.
+    pub security: ClientSecurity,
 }
 
 impl LoadtestConfig {
@@ -143,6 +145,7 @@ pub async fn loadtest(
             ReplicaOptions {
                 connect_timeout: Duration::from_secs(5),
                 connections: cfg.connections,
+                security: cfg.security.clone(),
                 ..Default::default()
             },
         )

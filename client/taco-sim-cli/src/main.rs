@@ -34,6 +34,8 @@ struct Cli {
     cmd: Cmd,
 }
 
+// Parsed once per process: the size difference between the variants does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Roll a scenario JSON out and write its trace CSV (RotorPy's columns).

@@ -392,3 +392,90 @@ fn replicas_fail_over_when_one_is_killed_and_restarted() {
     assert!(per.iter().all(|n| *n >= 20), "{per:?}\n{stdout}");
     assert!(stdout.contains("replica http://"), "{stdout}");
 }
+
+/// A server with TLS and a bearer token: the clients reach it with --tls-ca and --token-file
+/// (https:// URLs), and say precisely what is missing otherwise.
+#[test]
+fn clients_speak_tls_and_send_the_token() {
+    let tls = workspace_root().join("server/taco-server/tests/fixtures/tls");
+    let (cert, key, ca) = (
+        tls.join("server.crt"),
+        tls.join("server.key"),
+        tls.join("ca.crt"),
+    );
+    let token = tmp("token");
+    std::fs::write(&token, "s3cret-token\n").unwrap();
+    let server = Server::start(
+        &server_bin(),
+        &model(),
+        &[
+            "--tls-cert",
+            cert.to_str().unwrap(),
+            "--tls-key",
+            key.to_str().unwrap(),
+            "--auth-token-file",
+            token.to_str().unwrap(),
+        ],
+    );
+    let https = format!("https://localhost:{}", server.addr.port());
+    let (ca, token) = (ca.to_str().unwrap(), token.to_str().unwrap());
+    let latency = |extra: &[&str]| {
+        let mut a = vec!["latency", "--requests", "3", "--warmup", "0"];
+        a.extend(SMALL_BUDGET);
+        a.extend(extra);
+        taco_sim(&a)
+    };
+    let o = latency(&["--server", &https, "--tls-ca", ca, "--token-file", token]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("0 errors"), "{stdout}");
+    // The gain loop over TLS (ReplicaSet) too.
+    let o = taco_sim(&[
+        "fly",
+        "--trajectory",
+        &figure8(),
+        "--server",
+        &https,
+        "--tls-ca",
+        ca,
+        "--token-file",
+        token,
+        "--uniform-samples",
+        "64",
+        "--perturbations",
+        "32",
+        "--iterations",
+        "1",
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}");
+    assert!(stdout.contains("applied 12, misses 0"), "{stdout}");
+    for (extra, want) in [
+        (vec!["--server", &https, "--tls-ca", ca], "Unauthenticated"),
+        (
+            vec!["--server", &https],
+            "needs the server's root certificate",
+        ),
+        (
+            vec!["--server", "http://127.0.0.1:1", "--tls-ca", ca],
+            "--tls-ca needs an https:// URL",
+        ),
+        (
+            vec!["--server", &https, "--tls-ca", "/nonexistent.pem"],
+            "reading /nonexistent.pem",
+        ),
+    ] {
+        let o = latency(&extra);
+        let out = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(!o.status.success(), "{extra:?}: {out}");
+        assert!(out.contains(want), "{extra:?}: {out}");
+    }
+}

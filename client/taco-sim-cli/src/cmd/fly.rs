@@ -17,7 +17,7 @@ use taco_sim::scenario::{rollout_trace, trace_to_csv};
 use taco_sim::traj::{AnyTrajectory, PiecewisePolynomial, Trajectory};
 
 use super::{runtime, write_json};
-use crate::args::{BudgetArgs, LoopArgs};
+use crate::args::{BudgetArgs, LoopArgs, SecurityArgs};
 
 #[derive(clap::Args)]
 pub struct FlyArgs {
@@ -80,6 +80,8 @@ pub struct FlyArgs {
     /// Allow a --server that is not on this machine.
     #[arg(long)]
     allow_remote: bool,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 fn parse_offset(s: &str) -> Result<[f64; 3], String> {
@@ -258,7 +260,14 @@ fn fly_many(a: FlyArgs) -> Result<()> {
             let rt = runtime()?;
             let tuner = Arc::new({
                 let _guard = rt.enter();
-                ReplicaSet::connect_lazy(&urls, a.budget.budget(), ReplicaOptions::default())?
+                ReplicaSet::connect_lazy(
+                    &urls,
+                    a.budget.budget(),
+                    ReplicaOptions {
+                        security: a.security.security()?,
+                        ..Default::default()
+                    },
+                )?
             });
             let pacing = if realtime.is_some() {
                 Pacing::Realtime

@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use taco_gain_loop::grpc::{GrpcTuner, check_target, normalize_url};
 
 use super::{runtime, write_json};
-use crate::args::BudgetArgs;
+use crate::args::{BudgetArgs, SecurityArgs};
 use crate::loadtest::{LoadtestConfig, default_connections, latency, loadtest};
 use crate::queries::QueryPool;
 
@@ -48,6 +48,8 @@ pub struct LoadtestArgs {
     json: Option<PathBuf>,
     #[arg(long)]
     allow_remote: bool,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 #[derive(clap::Args)]
@@ -68,6 +70,8 @@ pub struct LatencyArgs {
     json: Option<PathBuf>,
     #[arg(long)]
     allow_remote: bool,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 /// `loadtest`.
@@ -84,6 +88,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         budget,
         json,
         allow_remote,
+        security,
     } = a;
     for url in &server {
         check_target(url, allow_remote)?;
@@ -100,6 +105,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         seed,
         server_pids: server_pid,
         budget: budget.budget(),
+        security: security.security()?,
     };
     cfg.validate().map_err(anyhow::Error::msg)?;
     let pool = Arc::new(
@@ -126,19 +132,22 @@ pub fn run_latency(a: LatencyArgs) -> Result<()> {
         budget,
         json,
         allow_remote,
+        security,
     } = a;
     check_target(&server, allow_remote)?;
+    let security = security.security()?;
     let url = normalize_url(&server);
     let timeout = Duration::try_from_secs_f64(timeout_ms / 1e3).context("--timeout-ms")?;
     let pool = QueryPool::build(seed, 64, 0.5).map_err(anyhow::Error::msg)?;
     let rt = runtime()?;
     let report = rt.block_on(async {
-        let ch = taco_gain_loop::grpc::endpoint(&url, Duration::from_secs(5))
-            .map_err(anyhow::Error::msg)?
+        let ch = taco_gain_loop::grpc::secure_endpoint(&url, Duration::from_secs(5), &security)?
             .connect()
             .await
             .with_context(|| format!("connecting to {url}"))?;
-        let tuner = GrpcTuner::from_channel(ch).with_budget(budget.budget());
+        let tuner = GrpcTuner::from_channel(ch)
+            .with_budget(budget.budget())
+            .with_security(&security)?;
         anyhow::Ok(
             latency(
                 &url,
