@@ -334,3 +334,73 @@ fn server_killed_mid_flight_falls_back_and_lands() {
     let e = f.report.tracking_error.unwrap();
     assert!(e.mean_m < 0.12 && e.max_m < 0.3, "{e:?}");
 }
+
+/// The command line on the figure-8 as uav_trajectories writes it (a trailing comma on every
+/// line, header included, and CRLF): the simulated Crazyflie flies it exactly as the bundled
+/// file, with the nominal gains and with TACO's (which track better).
+#[test]
+fn cli_flies_the_crazyswarm_file_as_distributed() {
+    let bundled = workspace_root().join("sim/data/figure8.csv");
+    let text = std::fs::read_to_string(&bundled).unwrap();
+    let dir = std::env::temp_dir().join(format!("taco-cf-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let trailing = dir.join("figure8_trailing.csv");
+    std::fs::write(
+        &trailing,
+        text.lines()
+            .map(|l| format!("{l},\r\n"))
+            .collect::<String>(),
+    )
+    .unwrap();
+    let run = |file: &Path, server: Option<&str>| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_taco-crazyflie"));
+        cmd.args(["--sim", "--sim-fast", "--time-scale", "1.5", "--trajectory"])
+            .arg(file);
+        if let Some(url) = server {
+            cmd.args([
+                "--server",
+                url,
+                "--uniform-samples",
+                "64",
+                "--perturbations",
+                "32",
+                "--iterations",
+                "1",
+            ]);
+        }
+        let o = cmd.output().unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        stdout
+    };
+    let mean_error = |out: &str| -> f64 {
+        let line = out
+            .lines()
+            .find(|l| l.contains("tracking error"))
+            .unwrap_or_else(|| panic!("{out}"));
+        let after = &line[line.find("mean ").unwrap_or_else(|| panic!("{line}")) + 5..];
+        after
+            .split_whitespace()
+            .next()
+            .unwrap()
+            .trim_end_matches('m')
+            .parse()
+            .unwrap_or_else(|_| panic!("{line}"))
+    };
+    let nominal = run(&trailing, None);
+    assert_eq!(
+        mean_error(&nominal),
+        mean_error(&run(&bundled, None)),
+        "{nominal}"
+    );
+    let server = start_server();
+    let taco = run(&trailing, Some(&server.url()));
+    assert!(
+        mean_error(&taco) < mean_error(&nominal),
+        "TACO:\n{taco}\nnominal:\n{nominal}"
+    );
+}
