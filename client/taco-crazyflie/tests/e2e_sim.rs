@@ -28,16 +28,7 @@ use taco_gain_loop::scheduler::{GainSource, SchedulerConfig};
 use taco_sim::traj::AnyTrajectory;
 
 fn server_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
-        return p.into();
-    }
-    let p = Path::new(env!("CARGO_BIN_EXE_taco-crazyflie")).with_file_name("taco-server");
-    assert!(
-        p.exists(),
-        "{} missing: build the server first (cargo build --release -p taco-server, same profile) or set TACO_SERVER_BIN",
-        p.display()
-    );
-    p
+    taco_e2e::server_bin(Path::new(env!("CARGO_BIN_EXE_taco-crazyflie")))
 }
 
 fn start_server() -> Server {

@@ -33,16 +33,7 @@ fn taco_sim_ok(args: &[&str]) -> String {
 }
 
 fn server_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
-        return p.into();
-    }
-    let p = Path::new(env!("CARGO_BIN_EXE_taco-sim")).with_file_name("taco-server");
-    assert!(
-        p.exists(),
-        "{} missing: build the server first (cargo build -p taco-server, same profile) or set TACO_SERVER_BIN",
-        p.display()
-    );
-    p
+    taco_e2e::server_bin(Path::new(env!("CARGO_BIN_EXE_taco-sim")))
 }
 
 fn model() -> PathBuf {

@@ -26,6 +26,23 @@ pub fn workspace_root() -> PathBuf {
         .to_path_buf()
 }
 
+/// The `taco-server` binary a test starts: `$TACO_SERVER_BIN`, else the one in the same
+/// `target/<profile>/` folder as `beside` (a binary of the package under test,
+/// `env!("CARGO_BIN_EXE_…")`, or the test's own `deps/` folder). Panics with how to build it.
+pub fn server_bin(beside: &Path) -> PathBuf {
+    if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
+        return p.into();
+    }
+    let p = beside.with_file_name("taco-server");
+    assert!(
+        p.exists(),
+        "{} missing: build the server first (cargo build --release -p taco-server, the same \
+         profile as this test) or set TACO_SERVER_BIN",
+        p.display()
+    );
+    p
+}
+
 /// A fixture model of `taco-model` (`tiny_full.json`, `tiny_notraj.json`).
 pub fn fixture(name: &str) -> PathBuf {
     workspace_root()

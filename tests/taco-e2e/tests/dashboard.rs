@@ -11,7 +11,7 @@
 
 use std::collections::BTreeSet;
 use std::io::{Read, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -22,23 +22,9 @@ use tonic::Code;
 const DASHBOARD: &str = "deploy/grafana/taco-server.json";
 
 fn server_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("TACO_SERVER_BIN") {
-        return p.into();
-    }
-    // target/<profile>/deps/dashboard-<hash>  →  target/<profile>/taco-server
+    // target/<profile>/deps/dashboard-<hash>: the server is beside deps/.
     let exe = std::env::current_exe().expect("the test executable's path");
-    let p = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("the test executable sits in target/<profile>/deps/")
-        .join("taco-server");
-    assert!(
-        p.exists(),
-        "{} missing: build the server first (cargo build --release -p taco-server, the same \
-         profile as this test) or set TACO_SERVER_BIN",
-        p.display()
-    );
-    p
+    taco_e2e::server_bin(exe.parent().expect("the test executable sits in deps/"))
 }
 
 /// PromQL queries of a dashboard: every panel's `targets[].expr` (rows' nested panels too) and
