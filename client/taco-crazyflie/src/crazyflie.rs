@@ -73,6 +73,11 @@ impl CrazyflieConfig {
     /// ([`BridgeError::Invalid`] naming the field).
     pub fn validate(&self) -> Result<(), BridgeError> {
         validate_uri(&self.uri)?;
+        self.validate_settings()
+    }
+
+    /// Checks everything but the URI (for [`CrazyflieVehicle::connect_link`]).
+    pub fn validate_settings(&self) -> Result<(), BridgeError> {
         if !(0.015..=0.1).contains(&self.mass_kg) {
             return Err(FieldError::new(
                 "mass_kg",
@@ -177,6 +182,36 @@ impl CrazyflieVehicle {
             uri: cfg.uri.clone(),
         })?
         .map_err(BridgeError::crazyflie(format!("connecting to {}", cfg.uri)))?;
+        Self::prepare(cf, cfg).await
+    }
+
+    /// Connects over an open link (the SITL's, [`crate::sitl::Sitl::take_connection`]) and
+    /// prepares the vehicle as [`Self::connect`] does; `cfg.uri` only names the link in
+    /// errors.
+    pub async fn connect_link(
+        link: crazyflie_link::Connection,
+        cfg: &CrazyflieConfig,
+    ) -> Result<Self, BridgeError> {
+        cfg.validate_settings()?;
+        let t0 = Instant::now();
+        let cf = tokio::time::timeout(
+            cfg.connect_timeout,
+            Crazyflie::connect_from_link(link, crazyflie_lib::NoTocCache),
+        )
+        .await
+        .map_err(|_| BridgeError::ConnectTimeout {
+            uri: cfg.uri.clone(),
+        })?
+        .map_err(BridgeError::crazyflie(format!("connecting to {}", cfg.uri)))?;
+        tracing::info!(
+            "connected to {} in {:.2} s (TOCs fetched)",
+            cfg.uri,
+            t0.elapsed().as_secs_f64()
+        );
+        Self::prepare(cf, cfg).await
+    }
+
+    async fn prepare(cf: Crazyflie, cfg: &CrazyflieConfig) -> Result<Self, BridgeError> {
         let cf = Arc::new(cf);
         for (name, value) in SETUP_PARAMS {
             cf.param

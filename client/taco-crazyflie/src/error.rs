@@ -43,6 +43,9 @@ pub enum BridgeError {
     /// No connection to the Crazyflie within the connect timeout.
     #[error("connecting to {uri}: timed out")]
     ConnectTimeout { uri: String },
+    /// The software-in-the-loop firmware (building or running it).
+    #[error(transparent)]
+    Sitl(#[from] crate::sitl::SitlError),
     /// A Crazyflie operation (connecting, a parameter, the log block) failed.
     #[error("{doing}: {source}")]
     Crazyflie {

@@ -17,6 +17,7 @@
 //! clock        wall clock (real time) and virtual clock (simulation)
 //! trajectory   CSV loading and generated figure-8 / circle
 //! extpose      external pose datagrams (UDP) to forward to the vehicle
+//! sitl         the real firmware (SITL build) on taco_sim's physics + a CRTP link to it
 //! ```
 pub mod bridge;
 pub mod clock;
@@ -29,6 +30,7 @@ pub mod plan;
 pub mod position;
 pub mod safety;
 pub mod sim_vehicle;
+pub mod sitl;
 pub mod trajectory;
 pub mod units;
 pub mod vehicle;

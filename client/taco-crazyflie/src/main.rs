@@ -2,7 +2,7 @@
 //! trajectory with the geometric position loop and TACO gains from a taco-server.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -25,6 +25,7 @@ use taco_crazyflie::mission::{
 };
 use taco_crazyflie::safety::TrajectoryError;
 use taco_crazyflie::sim_vehicle::{LinkFault, SimLinkConfig, SimVehicle, SimVehicleConfig};
+use taco_crazyflie::sitl::{Sitl, SitlConfig, SitlTelemetry, build};
 use taco_crazyflie::trajectory::{ShapeSpec, from_csv};
 use taco_crazyflie::vehicle::Vehicle;
 
@@ -37,7 +38,7 @@ use taco_crazyflie::vehicle::Vehicle;
                   at 100 Hz and sends roll/pitch/yaw-rate/thrust setpoints; the onboard PID controller \
                   flies the attitude. With --server, the gains are re-tuned every 0.5 s by TACO.\n\n\
                   Ctrl-C is an EMERGENCY STOP (motors off at once).",
-    group(clap::ArgGroup::new("vehicle").required(true).args(["uri", "sim"])),
+    group(clap::ArgGroup::new("vehicle").required(true).args(["uri", "sim", "sitl"])),
     group(clap::ArgGroup::new("reference").required(true).args(["trajectory", "figure8", "circle"]))
 )]
 struct Cli {
@@ -47,6 +48,14 @@ struct Cli {
     /// Fly the simulated Crazyflie instead of a radio.
     #[arg(long)]
     sim: bool,
+    /// Software in the loop: the real Crazyflie firmware on the simulator's physics, over
+    /// crazyflie-lib. PATH is its `cf2` binary, or the firmware's SITL source tree (copied to
+    /// a temporary folder, patched and built there first; needs cmake, make, gcc, python).
+    #[arg(long, value_name = "PATH")]
+    sitl: Option<PathBuf>,
+    /// --sitl: where the firmware's own output goes (default: a file in the temp folder).
+    #[arg(long, value_name = "FILE")]
+    sitl_log: Option<PathBuf>,
     /// taco-server URL (http://HOST:50051); without it the gains stay at --gains. Several
     /// replicas: comma-separated or the flag repeated (balanced, failed over).
     #[arg(long, value_delimiter = ',')]
@@ -133,10 +142,10 @@ struct Cli {
     /// --sim: packet loss probability per packet, both directions.
     #[arg(long, default_value_t = 0.01)]
     sim_loss: f64,
-    /// --sim: cut the link at this time after start, s.
+    /// --sim, --sitl: cut the link at this time after start, s.
     #[arg(long)]
     sim_cut_at_s: Option<f64>,
-    /// --sim: what --sim-cut-at-s cuts.
+    /// --sim, --sitl: what --sim-cut-at-s cuts.
     #[arg(long, value_enum, default_value_t = CutKind::Total)]
     sim_cut: CutKind,
     /// --sim: run faster than real time (virtual clock; the gain loop in lockstep).
@@ -260,7 +269,11 @@ fn real_main(cli: Cli) -> Result<i32> {
     )?;
     let sched = scheduler_config(&cli)?;
     let traj = Arc::new(trajectory(&cli)?);
-    let mass = if cli.sim { 0.03 } else { cli.mass_kg };
+    let mass = if cli.sim || cli.sitl.is_some() {
+        0.03
+    } else {
+        cli.mass_kg
+    };
     let mcfg = mission_config(&cli, mass)?;
     let mission = Mission::new(mcfg, traj.clone()).map_err(|e| {
         let too_fast = matches!(
@@ -275,6 +288,14 @@ fn real_main(cli: Cli) -> Result<i32> {
             e.into()
         }
     })?;
+    if cli.sitl.is_some() && cli.sim_fast {
+        bail!("--sim-fast cannot be used with --sitl: the firmware runs on the wall clock");
+    }
+    if let Some(t) = cli.sim_cut_at_s
+        && !(t.is_finite() && t >= 0.0)
+    {
+        bail!("--sim-cut-at-s must be >= 0, got {t}");
+    }
     if cli.sim {
         if !(cli.sim_latency_ms >= 0.0 && cli.sim_latency_ms <= 200.0) {
             bail!(
@@ -285,16 +306,19 @@ fn real_main(cli: Cli) -> Result<i32> {
         if !(0.0..=0.5).contains(&cli.sim_loss) {
             bail!("--sim-loss must be in 0 ..= 0.5, got {}", cli.sim_loss);
         }
-        if let Some(t) = cli.sim_cut_at_s
-            && !(t.is_finite() && t >= 0.0)
-        {
-            bail!("--sim-cut-at-s must be >= 0, got {t}");
-        }
     }
+    let sitl_bin = match &cli.sitl {
+        Some(p) => Some(sitl_binary(p)?),
+        None => None,
+    };
     println!(
         "trajectory: {:.2} s; vehicle: {}; gains: {}",
         traj.duration_s().unwrap_or(0.0),
-        cli.uri.as_deref().unwrap_or("simulated Crazyflie"),
+        match (&cli.uri, &sitl_bin) {
+            (Some(u), _) => u.clone(),
+            (None, Some(b)) => format!("the Crazyflie firmware in the loop ({})", b.display()),
+            (None, None) => "simulated Crazyflie".into(),
+        },
         if cli.server.is_empty() {
             "fixed (no --server)".to_string()
         } else {
@@ -361,6 +385,49 @@ fn real_main(cli: Cli) -> Result<i32> {
         let (report, vehicle) =
             fly_on_control_thread(vehicle, clock, mission, gl, interrupt, poses);
         rt.block_on(vehicle.shutdown(Duration::from_secs(1)));
+        report
+    } else if let Some(bin) = &sitl_bin {
+        let log = cli.sitl_log.clone().unwrap_or_else(|| {
+            std::env::temp_dir().join(format!("taco-cf2-sitl-{}.log", std::process::id()))
+        });
+        let mut sitl = Sitl::start(SitlConfig::new(bin.clone(), log.clone()))?;
+        println!(
+            "SITL: firmware pid {}, simulator port {}, firmware output {} (started in {} attempt(s))",
+            sitl.firmware_pid(),
+            sitl.port(),
+            log.display(),
+            sitl.start_attempts()
+        );
+        let link = sitl
+            .take_connection()
+            .context("the SITL's CRTP link was already taken")?;
+        let cfg = CrazyflieConfig {
+            uri: format!("sitl://127.0.0.1:{}", sitl.port()),
+            mass_kg: mass,
+            log_period_ms: 10,
+            connect_timeout: Duration::from_secs(20),
+        };
+        let vehicle = rt.block_on(CrazyflieVehicle::connect_link(link, &cfg))?;
+        let clock = WallClock::new();
+        let gl = make_loop(&clock)?;
+        if let Some(at) = cli.sim_cut_at_s {
+            let fault = match cli.sim_cut {
+                CutKind::Telemetry => LinkFault::Telemetry,
+                CutKind::Total => LinkFault::Total,
+            };
+            let sw = sitl.link_switch();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_secs_f64(at));
+                eprintln!("SITL link: {fault:?} cut");
+                sw.set(fault);
+            });
+        }
+        let (report, vehicle) =
+            fly_on_control_thread(vehicle, clock, mission, gl, interrupt, poses);
+        rt.block_on(vehicle.shutdown(Duration::from_secs(1)));
+        // Let the physics run on until the vehicle is at rest (or the watchdog has acted).
+        std::thread::sleep(Duration::from_millis(2500));
+        print_sitl(&sitl.telemetry());
         report
     } else {
         let link = SimLinkConfig {
@@ -439,6 +506,57 @@ fn sim_flight<C: Clock + Clone + 'static>(
         if t.crashed { "CRASHED" } else { "no crash" }
     );
     Ok(report)
+}
+
+/// The `cf2` binary for `--sitl PATH`: PATH itself, or built from the source tree PATH.
+fn sitl_binary(path: &Path) -> Result<PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.is_dir() {
+        bail!(
+            "--sitl {}: neither the cf2 binary nor the firmware's source tree",
+            path.display()
+        );
+    }
+    let work = std::env::temp_dir().join(format!("taco-cf2-build-{}", std::process::id()));
+    eprintln!(
+        "building the firmware (SITL) from {} in {} ...",
+        path.display(),
+        work.display()
+    );
+    let bin =
+        build::build_cf2(path, &work, 2).with_context(|| format!("--sitl {}", path.display()))?;
+    eprintln!("built {} (pass it to --sitl next time)", bin.display());
+    Ok(bin)
+}
+
+fn print_sitl(t: &SitlTelemetry) {
+    let at = |v: Option<f64>| v.map_or("-".to_string(), |s| format!("{s:.2} s"));
+    println!(
+        "SITL: max altitude {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, {}, motors {}, last motors off at {}, link cut at {}, lost at {}",
+        t.max_altitude_m,
+        t.max_tilt_rad.to_degrees(),
+        t.max_touchdown_speed_m_s,
+        if t.crashed { "CRASHED" } else { "no crash" },
+        if t.motors_on { "ON" } else { "off" },
+        at(t.motors_off_at_s),
+        at(t.link_cut_at_s),
+        at(t.link_lost_at_s),
+    );
+    println!(
+        "SITL: {} IMU and {} pose packets, {} motor packets; CRTP {} up, {} down, {} lost to the cut; supervisor: {} arming requests dropped, {} emergency stops translated; {} late physics steps (max lag {:.1} ms)",
+        t.imu_sent,
+        t.poses_sent,
+        t.motor_packets,
+        t.to_firmware,
+        t.to_client,
+        t.lost_to_cut,
+        t.arm_requests,
+        t.emergency_stops,
+        t.late_steps,
+        t.max_lag_ms
+    );
 }
 
 fn print_report(r: &MissionReport) {
