@@ -1,0 +1,352 @@
+//! The bridge against the real Crazyflie firmware, software in the loop (issue #17): the SITL
+//! build of the vendored firmware (`../shared/vendor/crazyflie-firmware-sitl`, or
+//! `$TACO_CF_FIRMWARE_DIR`), copied, patched and built once per run of this test binary
+//! (`target/tmp/cf2-sitl`), flies on taco-sim's physics while the unchanged
+//! `CrazyflieVehicle` talks to it through crazyflie-lib: the bundled figure-8 (×1.5) with
+//! TACO gains from a real `taco-server` and with the nominal gains, the link cut for good
+//! mid-trajectory, and the server killed mid-flight.
+//!
+//! Real time, on the wall clock (the firmware's FreeRTOS runs on it), so the flights run one
+//! after the other in one test function. Without cmake, make, gcc or python, or without the
+//! firmware tree, the test fails and says what is missing; it never skips.
+//!
+//! The server binary is the one next to this package's `taco-crazyflie` (build it first with
+//! `cargo build --release -p taco-server`) or `$TACO_SERVER_BIN`; ONNX Runtime comes from
+//! `$ORT_DYLIB_PATH`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use taco_core::BudgetRequest;
+use taco_core::Gains;
+use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
+use taco_crazyflie::clock::WallClock;
+use taco_crazyflie::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
+use taco_crazyflie::mission::{Mission, MissionConfig, MissionReport, Outcome};
+use taco_crazyflie::sim_vehicle::{LinkFault, LinkSwitch};
+use taco_crazyflie::sitl::{Sitl, SitlConfig, SitlTelemetry, build};
+use taco_crazyflie::trajectory::from_csv;
+use taco_e2e::{Server, workspace_root};
+use taco_gain_loop::scheduler::{GainSource, SchedulerConfig};
+use taco_sim::traj::AnyTrajectory;
+
+fn server_bin() -> PathBuf {
+    taco_e2e::server_bin(Path::new(env!("CARGO_BIN_EXE_taco-crazyflie")))
+}
+
+/// The vendored firmware tree: `$TACO_CF_FIRMWARE_DIR` or `<repo>/../shared/vendor/…`.
+fn firmware_dir() -> PathBuf {
+    let dir = std::env::var_os("TACO_CF_FIRMWARE_DIR").map_or_else(
+        || workspace_root().join("../shared/vendor/crazyflie-firmware-sitl"),
+        PathBuf::from,
+    );
+    assert!(
+        dir.join(build::PROTOCOL_HEADER).is_file(),
+        "the Crazyflie firmware's SITL tree is not at {} (set TACO_CF_FIRMWARE_DIR)",
+        dir.display()
+    );
+    dir
+}
+
+/// Builds `cf2` once (reused while the tree, its build info and the patches are the same).
+fn cf2() -> PathBuf {
+    let src = firmware_dir();
+    build::check_tools().unwrap_or_else(|e| panic!("{e}"));
+    let work = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cf2-sitl");
+    let bin = work.join("crazyflie-firmware/sitl_make/build/cf2");
+    let stamp = format!(
+        "{}\n{:?}\n{}",
+        src.display(),
+        build::PATCHES,
+        std::fs::read_to_string(src.join("build_info.json")).unwrap_or_default()
+    );
+    let stamp_file = work.join("stamp");
+    if bin.is_file() && std::fs::read_to_string(&stamp_file).ok().as_deref() == Some(&stamp) {
+        eprintln!("cf2: reusing {}", bin.display());
+        return bin;
+    }
+    let t0 = Instant::now();
+    let _ = std::fs::remove_file(&stamp_file);
+    let bin = build::build_cf2(&src, &work, 2).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::write(&stamp_file, stamp).unwrap();
+    eprintln!("cf2: built in {:.1} s", t0.elapsed().as_secs_f64());
+    bin
+}
+
+fn budget() -> Option<BudgetRequest> {
+    Some(BudgetRequest {
+        uniform_samples: Some(64),
+        perturbations: Some(32),
+        iterations: Some(1),
+        perturbation_std: None,
+    })
+}
+
+fn figure8() -> AnyTrajectory {
+    from_csv(
+        &workspace_root().join("sim/data/figure8.csv"),
+        [0.0; 3],
+        1.5,
+    )
+    .unwrap()
+}
+
+/// As tests/e2e_sim.rs: quicker take-off and landing than the defaults.
+fn mission(traj: AnyTrajectory) -> Mission {
+    let mut c = MissionConfig::new(0.03);
+    c.plan.takeoff_speed_m_s = 1.0;
+    c.plan.land_speed_m_s = 0.5;
+    c.plan.hold_start_s = 0.5;
+    Mission::new(c, Arc::new(traj)).unwrap()
+}
+
+/// figure8.csv's trajectory leg starts this long after the flight starts (as in e2e_sim).
+const TRACK_START_S: f64 = 2.9;
+
+type Action = (f64, Box<dyn FnOnce(&LinkSwitch) + Send>);
+
+struct Flight {
+    report: MissionReport,
+    sitl: SitlTelemetry,
+    /// The flight's start on the SITL's clock, s.
+    start_s: f64,
+    wall_s: f64,
+}
+
+fn fly(
+    cf2: &Path,
+    name: &str,
+    url: Option<&str>,
+    sched: SchedulerConfig,
+    at: Vec<Action>,
+) -> Flight {
+    let log = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("cf2-{name}.log"));
+    let mut sitl = Sitl::start(SitlConfig::new(cf2.to_path_buf(), log)).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let cfg = CrazyflieConfig {
+        uri: format!("sitl://127.0.0.1:{}", sitl.port()),
+        mass_kg: 0.03,
+        log_period_ms: 10,
+        connect_timeout: Duration::from_secs(20),
+    };
+    let link = sitl.take_connection().unwrap();
+    let v = rt
+        .block_on(CrazyflieVehicle::connect_link(link, &cfg))
+        .unwrap();
+    let clock = WallClock::new();
+    let gl = url.map(|u| {
+        gain_loop(
+            &ServerSpec {
+                urls: vec![u.to_string()],
+                budget: budget(),
+                ..Default::default()
+            },
+            &sched,
+            rt.handle(),
+            &clock,
+            "cf-sitl",
+            Gains::NOMINAL,
+        )
+        .unwrap()
+    });
+    let sw = sitl.link_switch();
+    let start_s = sitl.now_s();
+    let t0 = Instant::now();
+    let timer = std::thread::spawn(move || {
+        for (t, f) in at {
+            if let Some(d) = Duration::from_secs_f64(t).checked_sub(t0.elapsed()) {
+                std::thread::sleep(d);
+            }
+            f(&sw);
+        }
+    });
+    let (report, v) = fly_on_control_thread(
+        v,
+        clock,
+        mission(figure8()),
+        gl,
+        Arc::new(AtomicBool::new(false)),
+        None,
+    );
+    let wall_s = t0.elapsed().as_secs_f64();
+    timer.join().unwrap();
+    rt.block_on(v.shutdown(Duration::from_secs(1)));
+    // Whatever is still in the air comes down (or the firmware's watchdog acts).
+    std::thread::sleep(Duration::from_millis(2500));
+    let t = sitl.telemetry();
+    eprintln!(
+        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s)): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), late control steps {}",
+        report.outcome,
+        report.tracking_error,
+        report.loop_stats,
+        report.events,
+        sitl.start_attempts(),
+        t.max_altitude_m,
+        t.max_tilt_rad.to_degrees(),
+        t.max_touchdown_speed_m_s,
+        t.crashed,
+        t.motors_off_at_s,
+        t.link_cut_at_s,
+        t.link_lost_at_s,
+        t.arm_requests,
+        t.late_steps,
+        t.max_lag_ms,
+        report.overruns,
+    );
+    Flight {
+        report,
+        sitl: t,
+        start_s,
+        wall_s,
+    }
+}
+
+fn landed_softly(f: &Flight) {
+    let t = &f.sitl;
+    assert!(!t.crashed, "{t:?}");
+    assert!(!t.motors_on, "motors still on");
+    assert!(t.max_touchdown_speed_m_s < 1.0, "{t:?}");
+    let s = t.state.unwrap();
+    assert!(s.pos_world_m[2].abs() < 1e-9, "not on the ground: {s:?}");
+}
+
+/// All SITL flights, one after the other (the firmware and the physics run in real time).
+#[test]
+fn sitl_flights_against_the_real_firmware() {
+    let t_all = Instant::now();
+    let cf2 = cf2();
+    let server = start_server();
+
+    // 1. figure8.csv ×1.5 with TACO gains from the real server, then a landing.
+    let taco = fly(
+        &cf2,
+        "taco",
+        Some(&server.url()),
+        SchedulerConfig::default(),
+        vec![],
+    );
+    assert_eq!(taco.report.outcome, Outcome::Completed);
+    landed_softly(&taco);
+    assert!(taco.sitl.max_altitude_m > 0.95);
+    // The firmware auto-arms (this build); the bridge's arming requests were not forwarded.
+    assert!(taco.sitl.arm_requests >= 1);
+    let st = taco.report.loop_stats.unwrap();
+    assert!(st.requests >= 17, "{st:?}");
+    assert!(st.replies + 3 >= st.requests, "{st:?}");
+    assert_eq!(st.fallbacks, 0, "{st:?}");
+    assert!(
+        taco.report
+            .gain_changes
+            .iter()
+            .all(|c| c.source == GainSource::Tuned)
+    );
+    let e_taco = taco.report.tracking_error.unwrap();
+    assert!(e_taco.mean_m < 0.1 && e_taco.max_m < 0.25, "{e_taco:?}");
+
+    // 2. The same on the nominal gains.
+    let nominal = fly(&cf2, "nominal", None, SchedulerConfig::default(), vec![]);
+    assert_eq!(nominal.report.outcome, Outcome::Completed);
+    landed_softly(&nominal);
+    let e_nominal = nominal.report.tracking_error.unwrap();
+    eprintln!(
+        "SITL mean tracking error: TACO {:.4} m, nominal {:.4} m",
+        e_taco.mean_m, e_nominal.mean_m
+    );
+    assert!(
+        e_taco.mean_m < e_nominal.mean_m,
+        "TACO {e_taco:?} vs nominal {e_nominal:?}"
+    );
+
+    // 3. The link cut for good 1 s into the trajectory: the bridge stops at the link timeout;
+    //    the firmware's commander watchdog levels the vehicle after 0.5 s and stops the
+    //    motors after 2 s (supervisor.c: COMMANDER_WDT_TIMEOUT_STABILIZE / _SHUTDOWN).
+    let cut = TRACK_START_S + 1.0;
+    let lost = fly(
+        &cf2,
+        "link-cut",
+        Some(&server.url()),
+        SchedulerConfig::default(),
+        vec![(cut, Box::new(|sw| sw.set(LinkFault::Total)))],
+    );
+    assert!(
+        matches!(lost.report.outcome, Outcome::LinkLost { .. }),
+        "{:?}",
+        lost.report.outcome
+    );
+    assert!(lost.wall_s < cut + 2.0, "{}", lost.wall_s);
+    let t = &lost.sitl;
+    let cut_at = t.link_cut_at_s.expect("cut");
+    assert!(
+        (cut_at - lost.start_s - cut).abs() < 0.2,
+        "{cut_at} {}",
+        lost.start_s
+    );
+    let off = t.motors_off_at_s.expect("motors off");
+    eprintln!(
+        "link cut at {cut_at:.2} s: motors off {:.2} s later",
+        off - cut_at
+    );
+    assert!(off - cut_at > 1.9 && off - cut_at < 2.6, "{cut_at} {off}");
+    assert!(!t.motors_on);
+    // Levelled between the stabilize and the shutdown timeouts.
+    let tilt_max = t
+        .trace
+        .iter()
+        .filter(|p| p.t_s > cut_at + 0.8 && p.t_s < off)
+        .map(|p| p.tilt_rad.to_degrees())
+        .fold(0.0, f64::max);
+    eprintln!("tilt from 0.8 s after the cut to motors off: max {tilt_max:.1}°");
+    assert!(tilt_max < 5.0, "{tilt_max}");
+    // Then it fell: nothing onboard lands it.
+    assert!(t.state.unwrap().pos_world_m[2].abs() < 1e-9);
+
+    // 4. The server killed 1.5 s into the trajectory: last good gains, then nominal, then a
+    //    landing.
+    let url = server.url();
+    let slot = std::sync::Mutex::new(Some(server));
+    let kill: Box<dyn FnOnce(&LinkSwitch) + Send> = {
+        let s = slot.lock().unwrap().take();
+        Box::new(move |_| drop(s))
+    };
+    let sched = SchedulerConfig {
+        backoff_max_s: 0.5,
+        ..Default::default()
+    };
+    let killed = fly(
+        &cf2,
+        "server-killed",
+        Some(&url),
+        sched,
+        vec![(TRACK_START_S + 1.5, kill)],
+    );
+    assert_eq!(killed.report.outcome, Outcome::Completed);
+    landed_softly(&killed);
+    let st = killed.report.loop_stats.unwrap();
+    assert!(st.replies >= 3, "tuned before the kill: {st:?}");
+    assert!(st.unreachable + st.late >= 2, "{st:?}");
+    assert!(st.fallbacks >= 1, "{st:?}");
+    let sources: Vec<GainSource> = killed
+        .report
+        .gain_changes
+        .iter()
+        .map(|c| c.source)
+        .collect();
+    assert_eq!(sources.last(), Some(&GainSource::Nominal), "{sources:?}");
+    let e = killed.report.tracking_error.unwrap();
+    assert!(e.mean_m < 0.12 && e.max_m < 0.3, "{e:?}");
+    eprintln!("all SITL flights: {:.1} s", t_all.elapsed().as_secs_f64());
+}
+
+fn start_server() -> Server {
+    Server::start(
+        &server_bin(),
+        &workspace_root().join("models/full.json"),
+        &[],
+    )
+}
