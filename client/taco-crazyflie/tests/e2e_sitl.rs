@@ -25,12 +25,13 @@ use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
 use taco_crazyflie::clock::WallClock;
 use taco_crazyflie::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
 use taco_crazyflie::mission::{Mission, MissionConfig, MissionReport, Outcome};
+use taco_crazyflie::plan::{LegKind, Plan};
 use taco_crazyflie::sim_vehicle::{LinkFault, LinkSwitch};
 use taco_crazyflie::sitl::{Sitl, SitlConfig, SitlTelemetry, build};
 use taco_crazyflie::trajectory::from_csv;
 use taco_e2e::{Server, workspace_root};
 use taco_gain_loop::scheduler::{GainSource, SchedulerConfig};
-use taco_sim::traj::AnyTrajectory;
+use taco_sim::traj::{AnyTrajectory, Trajectory};
 
 fn server_bin() -> PathBuf {
     taco_e2e::server_bin(Path::new(env!("CARGO_BIN_EXE_taco-crazyflie")))
@@ -140,6 +141,8 @@ fn fly(
         .block_on(CrazyflieVehicle::connect_link(link, &cfg))
         .unwrap();
     let clock = WallClock::new();
+    // The mission's times are seconds since the clock's creation.
+    let start_s = sitl.now_s();
     let gl = url.map(|u| {
         gain_loop(
             &ServerSpec {
@@ -156,7 +159,6 @@ fn fly(
         .unwrap()
     });
     let sw = sitl.link_switch();
-    let start_s = sitl.now_s();
     let t0 = Instant::now();
     let timer = std::thread::spawn(move || {
         for (t, f) in at {
@@ -207,6 +209,41 @@ fn fly(
     }
 }
 
+/// The true tracking error (mean, max) over the trajectory leg, m: the physics' positions
+/// (every 10 ms) against the reference, where the report's error is the firmware's estimate
+/// against it.
+fn true_tracking_error(f: &Flight) -> (f64, f64) {
+    let traj = Arc::new(figure8());
+    let m = mission(figure8());
+    let plan = Plan::flight([0.0; 3], traj.clone(), &m.config().plan);
+    let take_off_s = f
+        .report
+        .events
+        .iter()
+        .find(|(_, e)| e.starts_with("take-off"))
+        .expect("take-off event")
+        .0;
+    let legs = plan.legs();
+    let track = legs.iter().position(|l| l.kind == LegKind::Track).unwrap();
+    let t_track = f.start_s + take_off_s + legs[..track].iter().map(|l| l.duration_s).sum::<f64>();
+    let errs: Vec<f64> = f
+        .sitl
+        .trace
+        .iter()
+        .filter(|p| p.t_s >= t_track && p.t_s <= t_track + legs[track].duration_s)
+        .map(|p| {
+            let r = traj.eval(p.t_s - t_track).pos_world_m;
+            (0..3)
+                .map(|i| (p.pos_world_m[i] - r[i]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    assert!(errs.len() > 500, "{} samples", errs.len());
+    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    (mean, errs.iter().copied().fold(0.0, f64::max))
+}
+
 fn landed_softly(f: &Flight) {
     let t = &f.sitl;
     assert!(!t.crashed, "{t:?}");
@@ -254,10 +291,17 @@ fn sitl_flights_against_the_real_firmware() {
     assert_eq!(nominal.report.outcome, Outcome::Completed);
     landed_softly(&nominal);
     let e_nominal = nominal.report.tracking_error.unwrap();
+    let (true_taco, true_nominal) = (true_tracking_error(&taco), true_tracking_error(&nominal));
     eprintln!(
-        "SITL mean tracking error: TACO {:.4} m, nominal {:.4} m",
-        e_taco.mean_m, e_nominal.mean_m
+        "SITL mean tracking error (firmware estimate): TACO {:.4} m, nominal {:.4} m; true: TACO {:.4} m (max {:.4}), nominal {:.4} m (max {:.4})",
+        e_taco.mean_m, e_nominal.mean_m, true_taco.0, true_taco.1, true_nominal.0, true_nominal.1
     );
+    // The estimator (Kalman filter on noise-free motion capture) is close to the truth.
+    assert!(
+        (true_taco.0 - e_taco.mean_m).abs() < 0.01,
+        "{true_taco:?} {e_taco:?}"
+    );
+    assert!(true_taco.0 < true_nominal.0);
     assert!(
         e_taco.mean_m < e_nominal.mean_m,
         "TACO {e_taco:?} vs nominal {e_nominal:?}"
