@@ -25,7 +25,7 @@ use taco_crazyflie::mission::{
 };
 use taco_crazyflie::safety::TrajectoryError;
 use taco_crazyflie::sim_vehicle::{LinkFault, SimLinkConfig, SimVehicle, SimVehicleConfig};
-use taco_crazyflie::sitl::{Sitl, SitlConfig, SitlTelemetry, build};
+use taco_crazyflie::sitl::{SitlConfig, SitlTelemetry, build, start_connected};
 use taco_crazyflie::trajectory::{ShapeSpec, from_csv};
 use taco_crazyflie::vehicle::Vehicle;
 
@@ -390,7 +390,17 @@ fn real_main(cli: Cli) -> Result<i32> {
         let log = cli.sitl_log.clone().unwrap_or_else(|| {
             std::env::temp_dir().join(format!("taco-cf2-sitl-{}.log", std::process::id()))
         });
-        let mut sitl = Sitl::start(SitlConfig::new(bin.clone(), log.clone()))?;
+        let cfg = CrazyflieConfig {
+            uri: "sitl".into(),
+            mass_kg: mass,
+            log_period_ms: 10,
+            connect_timeout: Duration::from_secs(5),
+        };
+        let (sitl, vehicle) = start_connected(
+            &SitlConfig::new(bin.clone(), log.clone()),
+            &cfg,
+            rt.handle(),
+        )?;
         println!(
             "SITL: firmware pid {}, simulator port {}, firmware output {} (started in {} attempt(s))",
             sitl.firmware_pid(),
@@ -398,16 +408,6 @@ fn real_main(cli: Cli) -> Result<i32> {
             log.display(),
             sitl.start_attempts()
         );
-        let link = sitl
-            .take_connection()
-            .context("the SITL's CRTP link was already taken")?;
-        let cfg = CrazyflieConfig {
-            uri: format!("sitl://127.0.0.1:{}", sitl.port()),
-            mass_kg: mass,
-            log_period_ms: 10,
-            connect_timeout: Duration::from_secs(20),
-        };
-        let vehicle = rt.block_on(CrazyflieVehicle::connect_link(link, &cfg))?;
         let clock = WallClock::new();
         let gl = make_loop(&clock)?;
         if let Some(at) = cli.sim_cut_at_s {

@@ -23,11 +23,11 @@ use taco_core::BudgetRequest;
 use taco_core::Gains;
 use taco_crazyflie::bridge::{ServerSpec, fly_on_control_thread, gain_loop};
 use taco_crazyflie::clock::WallClock;
-use taco_crazyflie::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
+use taco_crazyflie::crazyflie::CrazyflieConfig;
 use taco_crazyflie::mission::{Mission, MissionConfig, MissionReport, Outcome};
 use taco_crazyflie::plan::{LegKind, Plan};
 use taco_crazyflie::sim_vehicle::{LinkFault, LinkSwitch};
-use taco_crazyflie::sitl::{Sitl, SitlConfig, SitlTelemetry, build};
+use taco_crazyflie::sitl::{SitlConfig, SitlTelemetry, build, start_connected};
 use taco_crazyflie::trajectory::from_csv;
 use taco_e2e::{Server, workspace_root};
 use taco_gain_loop::scheduler::{GainSource, SchedulerConfig};
@@ -124,22 +124,19 @@ fn fly(
     at: Vec<Action>,
 ) -> Flight {
     let log = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("cf2-{name}.log"));
-    let mut sitl = Sitl::start(SitlConfig::new(cf2.to_path_buf(), log)).unwrap();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()
         .unwrap();
     let cfg = CrazyflieConfig {
-        uri: format!("sitl://127.0.0.1:{}", sitl.port()),
+        uri: "sitl".into(),
         mass_kg: 0.03,
         log_period_ms: 10,
-        connect_timeout: Duration::from_secs(20),
+        connect_timeout: Duration::from_secs(5),
     };
-    let link = sitl.take_connection().unwrap();
-    let v = rt
-        .block_on(CrazyflieVehicle::connect_link(link, &cfg))
-        .unwrap();
+    let (sitl, v) =
+        start_connected(&SitlConfig::new(cf2.to_path_buf(), log), &cfg, rt.handle()).unwrap();
     let clock = WallClock::new();
     // The mission's times are seconds since the clock's creation.
     let start_s = sitl.now_s();

@@ -46,6 +46,8 @@ use taco_sim::lanes::{LANES, splat};
 use taco_sim::params::VehicleParams;
 use tokio::sync::{mpsc, watch};
 
+use crate::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
+use crate::error::BridgeError;
 use crate::position::{euler_zyx, quat_from_euler_zyx, tilt_rad};
 use crate::sim_vehicle::{LinkFault, LinkSwitch};
 use crate::units::{GRAVITY_M_S2, motor_force_n};
@@ -285,9 +287,9 @@ pub struct Sitl {
 
 /// How long one start may take to calibrate the gyroscope, s (it takes about 1.1 s: 1024
 /// samples and at least 1 s of ticks, `sensorsFindBiasValue`, sensors_sitl.c).
-pub const CALIBRATION_TIMEOUT_S: f64 = 5.0;
+pub const CALIBRATION_TIMEOUT_S: f64 = 3.5;
 /// How many times [`Sitl::start`] starts the firmware before it gives up.
-pub const START_ATTEMPTS: u32 = 4;
+pub const START_ATTEMPTS: u32 = 6;
 
 fn io(doing: impl Into<String>) -> impl FnOnce(std::io::Error) -> SitlError {
     let doing = doing.into();
@@ -298,8 +300,9 @@ impl Sitl {
     /// Starts the firmware and the physics and returns once the firmware has calibrated its
     /// gyroscope (its estimator runs from then on); see the module docs.
     ///
-    /// The firmware hangs before its calibration in some starts (here about 1 in 5, with the
-    /// IMU paced strictly; more with bursts, see [`physics`]): a start that has not
+    /// The firmware hangs before its calibration in some starts (here 1 in 11 with the IMU
+    /// paced by spinning until the stabilizer runs; 4 in 14 with sleeping; more with bursts,
+    /// see [`physics`]): a start that has not
     /// calibrated within [`CALIBRATION_TIMEOUT_S`] is killed and retried, up to
     /// [`START_ATTEMPTS`] times in all ([`Sitl::start_attempts`] says how many it took).
     pub fn start(cfg: SitlConfig) -> Result<Self, SitlError> {
@@ -332,7 +335,16 @@ impl Sitl {
         let log = std::fs::File::create(&cfg.firmware_log)
             .map_err(io(format!("creating {}", cfg.firmware_log.display())))?;
         let log2 = log.try_clone().map_err(io("duplicating the log file"))?;
-        let mut child = Command::new(&cfg.firmware_bin)
+        // Line-buffered through coreutils' stdbuf where there is one: the firmware prints with
+        // printf and is killed, so a fully buffered log would lose its last lines.
+        let mut cmd = if line_buffering() {
+            let mut c = Command::new("stdbuf");
+            c.args(["-oL", "-eL"]).arg(&cfg.firmware_bin);
+            c
+        } else {
+            Command::new(&cfg.firmware_bin)
+        };
+        let mut child = cmd
             .arg(port.to_string())
             .arg("127.0.0.1")
             .stdin(Stdio::null())
@@ -461,7 +473,7 @@ impl Sitl {
         self.shared.tel().clone()
     }
 
-    /// How many starts it took (see [`Sitl::start`]).
+    /// How many starts it took (see [`Sitl::start`], [`start_connected`]).
     pub fn start_attempts(&self) -> u32 {
         self.attempts
     }
@@ -484,6 +496,46 @@ impl Sitl {
     /// Seconds since the start.
     pub fn now_s(&self) -> f64 {
         self.shared.t0.elapsed().as_secs_f64()
+    }
+}
+
+fn line_buffering() -> bool {
+    Command::new("stdbuf")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// Starts the SITL ([`Sitl::start`]) and connects a [`CrazyflieVehicle`] to it over its CRTP
+/// link, with `vehicle.connect_timeout` for the connection (TOCs included; 0.7 s here).
+/// On a loaded machine one start in about a dozen connected in 13 s and then delivered its
+/// log with gaps over 200 ms; a connection slower than the timeout restarts the firmware, up
+/// to [`START_ATTEMPTS`] starts in all (counting [`Sitl::start`]'s).
+pub fn start_connected(
+    cfg: &SitlConfig,
+    vehicle: &CrazyflieConfig,
+    rt: &tokio::runtime::Handle,
+) -> Result<(Sitl, CrazyflieVehicle), BridgeError> {
+    let mut attempt = 1;
+    loop {
+        let mut sitl = Sitl::start(cfg.clone())?;
+        let Some(link) = sitl.take_connection() else {
+            unreachable!("a fresh SITL has its link");
+        };
+        match rt.block_on(CrazyflieVehicle::connect_link(link, vehicle)) {
+            Ok(v) => {
+                sitl.attempts += attempt - 1;
+                return Ok((sitl, v));
+            }
+            Err(BridgeError::ConnectTimeout { .. }) if attempt < START_ATTEMPTS => {
+                tracing::warn!(
+                    "no connection to the SITL firmware within {:.1} s (start {attempt} of {START_ATTEMPTS}): restarting it",
+                    vehicle.connect_timeout.as_secs_f64()
+                );
+                attempt += 1;
+            }
+            Err(e) => return Err(e),
+        }
     }
 }
 
@@ -594,6 +646,7 @@ fn physics(
     };
     let mut k: u64 = 0;
     let mut last_imu: Option<Instant> = None;
+    let mut running = false;
     loop {
         if shared.stop.load(Ordering::Acquire) {
             return;
@@ -603,8 +656,14 @@ fn physics(
         // 5 ms hung it in 4 of 6 starts, one every 1 ms in none of 12), so a late step
         // integrates the missed ones and sends one IMU packet, never a burst.
         let due = start + Duration::from_secs_f64(k as f64 * IMU_PERIOD_S);
-        let due = last_imu.map_or(due, |l| due.max(l + MIN_IMU_GAP));
-        let lag_ms = wait_until(due);
+        // Until the stabilizer runs, not even the catch-up goes faster than 1 kHz.
+        let gap = if running {
+            MIN_IMU_GAP
+        } else {
+            START_UP_IMU_GAP
+        };
+        let due = last_imu.map_or(due, |l| due.max(l + gap));
+        let lag_ms = wait_until(due, if running { SPIN } else { START_UP_SPIN });
         let now = Instant::now();
         let behind = now.saturating_duration_since(start).as_secs_f64() / IMU_PERIOD_S;
         let steps = ((behind.floor() as u64 + 1).saturating_sub(k)).clamp(1, MAX_CATCH_UP_STEPS);
@@ -668,7 +727,7 @@ fn physics(
         // Poses only once the stabilizer runs: poses during the firmware's start-up hung it
         // before its gyroscope calibration in 2 of 6 starts (the Python probe, one IMU packet
         // per ms and a pose every 10 ms).
-        let running = tel.gyro_calibrated_at_s.is_some() || tel.motor_packets > 0;
+        running = tel.gyro_calibrated_at_s.is_some() || tel.motor_packets > 0;
         if running && pose_due {
             send(&wire::ext_pose_packet(state.pos_world_m, state.quat_xyzw));
             tel.poses_sent += 1;
@@ -706,21 +765,26 @@ fn physics(
     }
 }
 
-/// The shortest time between two IMU packets (see [`physics`]).
+/// The shortest time between two IMU packets (see [`physics`]), and before the firmware's
+/// stabilizer runs.
 const MIN_IMU_GAP: Duration = Duration::from_micros(500);
+const START_UP_IMU_GAP: Duration = Duration::from_micros(950);
 /// A step later than this many periods is not caught up (the physics then runs slow).
 const MAX_CATCH_UP_STEPS: u64 = 50;
 /// How long before a deadline the wait stops sleeping and spins (sleeps overshoot).
 const SPIN: Duration = Duration::from_micros(150);
 
-/// Sleeps, then spins, until `due`; returns how late it is already, ms.
-fn wait_until(due: Instant) -> f64 {
+/// Until the stabilizer runs, the wait only spins (a steady 1 kHz from the first packet).
+const START_UP_SPIN: Duration = Duration::from_millis(2);
+
+/// Sleeps, then spins for the last `spin`, until `due`; returns how late it is already, ms.
+fn wait_until(due: Instant, spin: Duration) -> f64 {
     let now = Instant::now();
     if now >= due {
         return (now - due).as_secs_f64() * 1e3;
     }
-    if due - now > SPIN {
-        std::thread::sleep(due - now - SPIN);
+    if due - now > spin {
+        std::thread::sleep(due - now - spin);
     }
     while Instant::now() < due {
         std::thread::yield_now();
