@@ -25,6 +25,11 @@ use crate::position::{euler_zyx, quat_from_euler_zyx, tilt_rad};
 use crate::units::{RpytSetpoint, StateEstimateZ, StateSi, motor_force_n};
 use crate::vehicle::{AttitudePid, ExternalPose, LinkStatus, StateSample, Vehicle};
 
+/// A touchdown faster than this counts as a crash, m/s (here and in [`crate::sitl`]).
+pub const CRASH_TOUCHDOWN_M_S: f64 = 1.5;
+/// A touchdown more tilted than this counts as a crash, degrees.
+pub const CRASH_TILT_DEG: f64 = 60.0;
+
 /// The emulated radio link.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimLinkConfig {
@@ -394,7 +399,7 @@ impl<C: Clock> SimVehicle<C> {
             if tel.airborne {
                 let v = -s.vel_world_m_s[2];
                 tel.max_touchdown_speed_m_s = tel.max_touchdown_speed_m_s.max(v);
-                if v > 1.5 || tilt > 60f64.to_radians() {
+                if v > CRASH_TOUCHDOWN_M_S || tilt > CRASH_TILT_DEG.to_radians() {
                     tel.crashed = true;
                 }
             }

@@ -49,7 +49,7 @@ use tokio::sync::{mpsc, watch};
 use crate::crazyflie::{CrazyflieConfig, CrazyflieVehicle};
 use crate::error::BridgeError;
 use crate::position::{euler_zyx, quat_from_euler_zyx, tilt_rad};
-use crate::sim_vehicle::{LinkFault, LinkSwitch};
+use crate::sim_vehicle::{CRASH_TILT_DEG, CRASH_TOUCHDOWN_M_S, LinkFault, LinkSwitch};
 use crate::units::{GRAVITY_M_S2, motor_force_n};
 use wire::FromFirmware;
 
@@ -610,7 +610,7 @@ fn ground_contact(s: &mut VehicleState, ground_z_m: f64, tel: &mut SitlTelemetry
         if tel.airborne {
             let v = -s.vel_world_m_s[2];
             tel.max_touchdown_speed_m_s = tel.max_touchdown_speed_m_s.max(v);
-            if v > 1.5 || tilt > 60f64.to_radians() {
+            if v > CRASH_TOUCHDOWN_M_S || tilt > CRASH_TILT_DEG.to_radians() {
                 tel.crashed = true;
             }
         }
@@ -710,8 +710,8 @@ fn physics(
             ground_contact(&mut next, ground_z_m, &mut tel);
             f = specific_force_body_m_s2(&state, &next, IMU_PERIOD_S);
             state = next;
-            pose_due |= k % pose_every == 0;
-            if k % 10 == 0 {
+            pose_due |= k.is_multiple_of(pose_every);
+            if k.is_multiple_of(10) {
                 tel.trace.push(TracePoint {
                     t_s,
                     pos_world_m: state.pos_world_m,
@@ -754,7 +754,7 @@ fn physics(
         } else {
             cut_since = None;
         }
-        if tel.imu_sent % 100 == 0
+        if tel.imu_sent.is_multiple_of(100)
             && tel.firmware_exit.is_none()
             && let Some(status) = shared.exited()
         {
