@@ -15,6 +15,24 @@
 //!    arrives at 1 kHz, so on a loaded machine a parameter or log-TOC request of the client
 //!    was sometimes dropped, and `crazyflie-lib`, which relies on the radio's link layer to
 //!    retransmit, then waits for its answer forever. The copy's queue holds 256.
+//! 3. to 5. **The motor command's latency.** On a Crazyflie the stabilizer task writes the
+//!    motor timers itself, a fraction of a millisecond after the IMU sample. In the fork the
+//!    stabilizer hands its motor packet to the CRTP TX queue (`crtpSendPacket`,
+//!    `src/modules/src/power_distribution_sitl.c`), and sends at most one per FreeRTOS tick;
+//!    the received IMU packet likewise waits in the CRTP RX queue. The TX and RX tasks, the
+//!    socket task and the Kalman task all run at priority 2, time-sliced on the 1 ms tick,
+//!    and the socket task holds its slice blocked in `poll`, so each direction waited up to a
+//!    tick: the reply to an IMU packet came 0.93 ms after it (median; a third after more than
+//!    1 ms, half of the IMU packets got none), which missed the next physics step. That delay
+//!    in the 500 Hz rate loop (its derivative term unfiltered, `pid_rate.*_kd` 2.5) kept it
+//!    in a 50 Hz limit cycle of ±17 °/s that drove the motors from 0 to full PWM, and the
+//!    figure-8 with TACO's stiffer position gains tracked 14–32 cm instead of 3 (bridge
+//!    README, SITL section). The copy sends the motor packet from the stabilizer straight to
+//!    the socket (3: `socketlinkSendNow` in `src/hal/src/socketlink.c`, 4: its call in
+//!    `motorsSetRatio`), every stabilizer iteration (5: no once-per-tick gate), and
+//! 6. the socket task yields after queueing a received packet, so the RX task dispatches it
+//!    at once instead of at the next tick. The reply now comes 0.3 ms after the IMU packet
+//!    (median, 99 % within 0.9 ms) and the rate loop is quiet.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,7 +52,7 @@ pub struct Patch {
 }
 
 /// The patches (see the module docs).
-pub const PATCHES: [Patch; 2] = [
+pub const PATCHES: [Patch; 6] = [
     Patch {
         file: PROTOCOL_HEADER,
         from: "#define CRTP_PROTOCOL_VERSION 7\n",
@@ -44,6 +62,37 @@ pub const PATCHES: [Patch; 2] = [
         file: "src/hal/src/socketlink.c",
         from: "  crtpPacketDelivery = xQueueCreate(5, sizeof(CRTPPacket));\n",
         to: "  crtpPacketDelivery = xQueueCreate(256, sizeof(CRTPPacket)); /* taco SITL: was 5 */\n",
+    },
+    Patch {
+        file: "src/hal/src/socketlink.c",
+        from: "static int socketlinkSendPacket(CRTPPacket *p);\n",
+        to: "static int socketlinkSendPacket(CRTPPacket *p);\n\
+/* taco SITL: a packet straight to the simulator, from the calling task (the stabilizer's\n\
+ * motor packet: not through the CRTP TX queue and its time-sliced task). */\n\
+int socketlinkSendNow(const CRTPPacket *p)\n\
+{\n\
+  uint8_t b[CRTP_MAX_DATA_SIZE + 1];\n\
+  if (!isInit || p->size > CRTP_MAX_DATA_SIZE) {\n\
+    return 0;\n\
+  }\n\
+  memcpy(b, p->raw, p->size + 1);\n\
+  return sendto(fd, b, p->size + 1, 0, (struct sockaddr *)&remaddr, sizeof(remaddr)) > 0;\n\
+}\n",
+    },
+    Patch {
+        file: "src/modules/src/power_distribution_sitl.c",
+        from: "    crtpSendPacket(&p);\n",
+        to: "    { extern int socketlinkSendNow(const CRTPPacket *p); socketlinkSendNow(&p); } /* taco SITL: was crtpSendPacket */\n",
+    },
+    Patch {
+        file: "src/modules/src/power_distribution_sitl.c",
+        from: "  if (xTaskGetTickCount() - lastSentTime >= M2T(1)){\n",
+        to: "  if (true) { /* taco SITL: every iteration, was once per tick */\n",
+    },
+    Patch {
+        file: "src/hal/src/socketlink.c",
+        from: "        xQueueSend(crtpPacketDelivery, &p, 0);\n",
+        to: "        xQueueSend(crtpPacketDelivery, &p, 0);\n        taskYIELD(); /* taco SITL: the RX task dispatches it now, not at the next tick */\n",
     },
 ];
 
@@ -186,6 +235,41 @@ mod tests {
         assert!(e.to_string().contains("CRTP_PROTOCOL_VERSION 7"), "{e}");
         let e = build_cf2(&dir.join("nothing"), &dir, 1).unwrap_err();
         assert!(matches!(e, SitlError::NotAFirmwareTree(_)), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Every patch applies to the vendored tree (where it is: the SITL test builds it anyway),
+    /// in order, and each replaced line is gone afterwards.
+    #[test]
+    fn all_patches_apply_to_the_vendored_tree() {
+        let src = std::env::var_os("TACO_CF_FIRMWARE_DIR").map_or_else(
+            || {
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../../../shared/vendor/crazyflie-firmware-sitl")
+            },
+            PathBuf::from,
+        );
+        if !src.join(PROTOCOL_HEADER).is_file() {
+            eprintln!("no firmware tree at {}: skipped", src.display());
+            return;
+        }
+        let dir = std::env::temp_dir().join(format!("taco-cf-patches-{}", std::process::id()));
+        for p in &PATCHES {
+            let to = dir.join(p.file);
+            if !to.is_file() {
+                std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+                std::fs::copy(src.join(p.file), &to).unwrap();
+            }
+        }
+        for p in &PATCHES {
+            apply(&dir, p).unwrap_or_else(|e| panic!("{e}"));
+        }
+        for p in &PATCHES {
+            let t = std::fs::read_to_string(dir.join(p.file)).unwrap();
+            assert!(t.contains(p.to), "{}: {}", p.file, p.to);
+        }
+        let motors = std::fs::read_to_string(dir.join(PATCHES[3].file)).unwrap();
+        assert!(!motors.contains("crtpSendPacket(&p)"), "{motors}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
