@@ -545,17 +545,23 @@ fn print_sitl(t: &SitlTelemetry) {
         at(t.link_lost_at_s),
     );
     println!(
-        "SITL: {} IMU and {} pose packets, {} motor packets; CRTP {} up, {} down, {} lost to the cut; supervisor: {} arming requests dropped, {} emergency stops translated; {} late physics steps (max lag {:.1} ms)",
+        "SITL: {} IMU and {} pose packets, {} motor packets ({} IMU packets without a reply in time); CRTP {} up, {} down, {} lost to the cut; supervisor: {} arming requests dropped, {} emergency stops translated; {} late physics steps (max lag {:.1} ms); {}",
         t.imu_sent,
         t.poses_sent,
         t.motor_packets,
+        t.imu_without_reply,
         t.to_firmware,
         t.to_client,
         t.lost_to_cut,
         t.arm_requests,
         t.emergency_stops,
         t.late_steps,
-        t.max_lag_ms
+        t.max_lag_ms,
+        match &t.realtime_refused {
+            None if t.realtime => "firmware and physics real-time (SCHED_RR)".to_string(),
+            None => "normal priority".to_string(),
+            Some(e) => format!("normal priority (real-time refused: {e})"),
+        }
     );
 }
 

@@ -23,6 +23,16 @@
 //! - every other packet of the firmware goes to the link, and the link's packets to the
 //!   firmware ([`wire::translate_uplink`] for the supervisor port).
 //!
+//! The firmware process and the physics thread run in the real-time scheduling class
+//! (`SCHED_RR`, priority [`REALTIME_PRIORITY`]) where the OS grants it (root, `CAP_SYS_NICE`
+//! or an `RLIMIT_RTPRIO` of at least that; [`SitlConfig::realtime`]): they are the vehicle,
+//! whose stabilizer has a processor of its own. At normal priority, with two busy loops beside
+//! a build on this 2-core machine, the physics got out 320–430 IMU packets a second instead
+//! of 1000, the firmware's clock lost 18–23 % of its ticks, and the figure-8 crashed. The
+//! bridge, crazyflie-lib and the server keep their normal priority, as on a ground station.
+//! Where real time is refused the SITL runs at normal priority and says so
+//! ([`SitlTelemetry::realtime`]).
+//!
 //! A [`LinkSwitch`] cuts the CRTP link (the firmware and the physics run on); a link cut in
 //! both directions for [`SitlConfig::link_timeout_s`] is reported lost, as a radio reports a
 //! link without acknowledgements. The firmware process is killed when the [`Sitl`] is
@@ -57,6 +67,10 @@ use wire::FromFirmware;
 /// expects 1 kHz (`RATE_MAIN_LOOP`, `stabilizer_types.h`; sensors_sitl.c's filters are set
 /// for 1000 Hz).
 pub const IMU_PERIOD_S: f64 = 0.001;
+
+/// The `SCHED_RR` priority of the firmware and the physics thread (1..=99; low: kernel
+/// threads and anything else real-time stay above).
+pub const REALTIME_PRIORITY: i32 = 10;
 
 /// Why the SITL could not be built or run.
 #[derive(Debug, thiserror::Error)]
@@ -129,6 +143,9 @@ pub struct SitlConfig {
     pub link_timeout_s: f64,
     /// How long to wait for the firmware's handshake, s.
     pub ready_timeout_s: f64,
+    /// Run the firmware and the physics thread as real-time threads where permitted (see the
+    /// module docs).
+    pub realtime: bool,
 }
 
 impl SitlConfig {
@@ -143,6 +160,7 @@ impl SitlConfig {
             pose_period_s: 0.01,
             link_timeout_s: 1.0,
             ready_timeout_s: 15.0,
+            realtime: true,
         }
     }
 
@@ -193,6 +211,8 @@ pub struct TracePoint {
     pub pos_world_m: [f64; 3],
     pub tilt_rad: f64,
     pub motors_on: bool,
+    /// The largest of the four PWM ratios (65535: a motor at full power).
+    pub max_pwm: u16,
 }
 
 /// What happened in the SITL (times in s since [`Sitl::start`]).
@@ -229,6 +249,13 @@ pub struct SitlTelemetry {
     /// Physics steps that started more than 2 ms late, and the largest delay, ms.
     pub late_steps: u64,
     pub max_lag_ms: f64,
+    /// IMU packets, while the motors ran, that the next step found no motor packet for: the
+    /// firmware's answer came later than 1 ms.
+    pub imu_without_reply: u64,
+    /// The firmware and the physics thread ran as real-time threads ([`SitlConfig::realtime`]
+    /// and permitted); why not, where they did not.
+    pub realtime: bool,
+    pub realtime_refused: Option<String>,
     pub link_cut_at_s: Option<f64>,
     pub link_lost_at_s: Option<f64>,
     pub trace: Vec<TracePoint>,
@@ -344,14 +371,32 @@ impl Sitl {
         } else {
             Command::new(&cfg.firmware_bin)
         };
-        let mut child = cmd
-            .arg(port.to_string())
+        cmd.arg(port.to_string())
             .arg("127.0.0.1")
             .stdin(Stdio::null())
             .stdout(log)
-            .stderr(log2)
-            .spawn()
-            .map_err(io(format!("starting {}", cfg.firmware_bin.display())))?;
+            .stderr(log2);
+        // Spawned from a thread of its own that is real-time first: the process and every
+        // thread its FreeRTOS creates inherit the policy (sched(7)), with no window in which
+        // one of them runs at normal priority.
+        let (spawned, refused) = std::thread::scope(|s| {
+            s.spawn(|| {
+                let refused = if cfg.realtime {
+                    set_realtime(REALTIME_PRIORITY).err()
+                } else {
+                    None
+                };
+                (cmd.spawn(), refused)
+            })
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p))
+        });
+        let mut child = spawned.map_err(io(format!("starting {}", cfg.firmware_bin.display())))?;
+        if let Some(e) = &refused {
+            tracing::warn!(
+                "the SITL firmware runs at normal priority (SCHED_RR {REALTIME_PRIORITY} refused: {e}): on a loaded machine its timing suffers"
+            );
+        }
         let pid = child.id();
         tracing::info!("SITL firmware pid {pid}, simulator on 127.0.0.1:{port}");
         let t0 = Instant::now();
@@ -403,7 +448,11 @@ impl Sitl {
             stop: AtomicBool::new(false),
             switch: LinkSwitch::default(),
             lost,
-            telemetry: Mutex::new(SitlTelemetry::default()),
+            telemetry: Mutex::new(SitlTelemetry {
+                realtime: cfg.realtime && refused.is_none(),
+                realtime_refused: refused.map(|e| e.to_string()),
+                ..Default::default()
+            }),
             t0,
             log: cfg.firmware_log.clone(),
         });
@@ -412,7 +461,16 @@ impl Sitl {
             let (shared, cfg) = (shared.clone(), cfg.clone());
             std::thread::Builder::new()
                 .name("sitl-physics".into())
-                .spawn(move || physics(&shared, &cfg, &model, &down_tx))
+                .spawn(move || {
+                    let want = shared.tel().realtime;
+                    if want && let Err(e) = set_realtime(REALTIME_PRIORITY) {
+                        tracing::warn!("the SITL physics thread runs at normal priority: {e}");
+                        let mut t = shared.tel();
+                        t.realtime = false;
+                        t.realtime_refused = Some(e.to_string());
+                    }
+                    physics(&shared, &cfg, &model, &down_tx)
+                })
                 .map_err(io("spawning the physics thread"))?
         };
         let mut sitl = Self {
@@ -497,6 +555,32 @@ impl Sitl {
     pub fn now_s(&self) -> f64 {
         self.shared.t0.elapsed().as_secs_f64()
     }
+}
+
+/// Puts the calling thread in the `SCHED_RR` class at `priority` (threads and processes it
+/// starts inherit it).
+#[cfg(target_os = "linux")]
+fn set_realtime(priority: i32) -> std::io::Result<()> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: sched_setscheduler(2) with pid 0 changes only the calling thread's policy; it
+    // reads `param`, a valid sched_param alive for the call, and touches no other memory.
+    #[allow(unsafe_code)]
+    let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_RR, &param) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn set_realtime(_priority: i32) -> std::io::Result<()> {
+    Err(std::io::Error::new(
+        std::io::ErrorKind::Unsupported,
+        "real-time scheduling is only set up on Linux",
+    ))
 }
 
 fn line_buffering() -> bool {
@@ -670,6 +754,7 @@ fn physics(
         let fault = shared.switch.get();
         let t_s = shared.t0.elapsed().as_secs_f64();
         let mut tel = shared.tel();
+        let motor_packets_before = tel.motor_packets;
         if lag_ms > 2.0 {
             tel.late_steps += 1;
         }
@@ -700,6 +785,9 @@ fn physics(
                 | FromFirmware::Malformed(_) => {}
             }
         }
+        if pwm.iter().any(|p| *p > 0) && tel.motor_packets == motor_packets_before {
+            tel.imu_without_reply += 1;
+        }
         // The physics steps due, on the latest motor command; one IMU packet.
         let cmd = rotor_commands_rad_s(&cfg.params, pwm);
         let mut f = [0.0; 3];
@@ -717,6 +805,7 @@ fn physics(
                     pos_world_m: state.pos_world_m,
                     tilt_rad: tilt_rad(state.quat_xyzw),
                     motors_on: pwm.iter().any(|p| *p > 0),
+                    max_pwm: pwm.iter().copied().max().unwrap_or(0),
                 });
             }
             k += 1;
