@@ -135,8 +135,10 @@ fn fly(
         log_period_ms: 10,
         connect_timeout: Duration::from_secs(5),
     };
-    let (sitl, v) =
-        start_connected(&SitlConfig::new(cf2.to_path_buf(), log), &cfg, rt.handle()).unwrap();
+    let mut sitl_cfg = SitlConfig::new(cf2.to_path_buf(), log);
+    // TACO_SITL_REALTIME=0: the firmware and the physics at normal priority (for comparison).
+    sitl_cfg.realtime = std::env::var("TACO_SITL_REALTIME").as_deref() != Ok("0");
+    let (sitl, v) = start_connected(&sitl_cfg, &cfg, rt.handle()).unwrap();
     let clock = WallClock::new();
     // The mission's times are seconds since the clock's creation.
     let start_s = sitl.now_s();
@@ -180,12 +182,16 @@ fn fly(
     std::thread::sleep(Duration::from_millis(2500));
     let t = sitl.telemetry();
     eprintln!(
-        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s)): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), late control steps {}",
+        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s), real-time {}{}): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), {} of {} IMU packets without a motor reply in time, late control steps {}, load {}",
         report.outcome,
         report.tracking_error,
         report.loop_stats,
         report.events,
         sitl.start_attempts(),
+        t.realtime,
+        t.realtime_refused
+            .as_ref()
+            .map_or(String::new(), |e| format!(" (refused: {e})")),
         t.max_altitude_m,
         t.max_tilt_rad.to_degrees(),
         t.max_touchdown_speed_m_s,
@@ -196,7 +202,10 @@ fn fly(
         t.arm_requests,
         t.late_steps,
         t.max_lag_ms,
+        t.imu_without_reply,
+        t.imu_sent,
         report.overruns,
+        load_average(),
     );
     Flight {
         report,
@@ -206,10 +215,15 @@ fn fly(
     }
 }
 
-/// The true tracking error (mean, max) over the trajectory leg, m: the physics' positions
-/// (every 10 ms) against the reference, where the report's error is the firmware's estimate
-/// against it.
-fn true_tracking_error(f: &Flight) -> (f64, f64) {
+/// The 1-, 5- and 15-minute load averages (`/proc/loadavg`), for the log.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
+}
+
+/// The trajectory leg on the SITL's clock, s, and the reference.
+fn track_leg(f: &Flight) -> (f64, f64, Arc<AnyTrajectory>) {
     let traj = Arc::new(figure8());
     let m = mission(figure8());
     let plan = Plan::flight([0.0; 3], traj.clone(), &m.config().plan);
@@ -223,11 +237,19 @@ fn true_tracking_error(f: &Flight) -> (f64, f64) {
     let legs = plan.legs();
     let track = legs.iter().position(|l| l.kind == LegKind::Track).unwrap();
     let t_track = f.start_s + take_off_s + legs[..track].iter().map(|l| l.duration_s).sum::<f64>();
+    (t_track, t_track + legs[track].duration_s, traj)
+}
+
+/// The true tracking error (mean, max) over the trajectory leg, m: the physics' positions
+/// (every 10 ms) against the reference, where the report's error is the firmware's estimate
+/// against it.
+fn true_tracking_error(f: &Flight) -> (f64, f64) {
+    let (t_track, t_end, traj) = track_leg(f);
     let errs: Vec<f64> = f
         .sitl
         .trace
         .iter()
-        .filter(|p| p.t_s >= t_track && p.t_s <= t_track + legs[track].duration_s)
+        .filter(|p| p.t_s >= t_track && p.t_s <= t_end)
         .map(|p| {
             let r = traj.eval(p.t_s - t_track).pos_world_m;
             (0..3)
@@ -239,6 +261,20 @@ fn true_tracking_error(f: &Flight) -> (f64, f64) {
     assert!(errs.len() > 500, "{} samples", errs.len());
     let mean = errs.iter().sum::<f64>() / errs.len() as f64;
     (mean, errs.iter().copied().fold(0.0, f64::max))
+}
+
+/// The share of the trajectory leg's samples (every 10 ms) with a motor at full PWM. The
+/// rate loop's 50 Hz limit cycle (bridge README, SITL section) put 2–15 % there; a quiet
+/// loop none on this figure-8 (its thrust peaks near 45 000).
+fn saturated_share(f: &Flight) -> f64 {
+    let (t0, t1, _) = track_leg(f);
+    let on_leg: Vec<_> = f
+        .sitl
+        .trace
+        .iter()
+        .filter(|p| p.t_s >= t0 && p.t_s <= t1)
+        .collect();
+    on_leg.iter().filter(|p| p.max_pwm == u16::MAX).count() as f64 / on_leg.len().max(1) as f64
 }
 
 fn landed_softly(f: &Flight) {
@@ -289,10 +325,31 @@ fn sitl_flights_against_the_real_firmware() {
     landed_softly(&nominal);
     let e_nominal = nominal.report.tracking_error.unwrap();
     let (true_taco, true_nominal) = (true_tracking_error(&taco), true_tracking_error(&nominal));
+    let (sat_taco, sat_nominal) = (saturated_share(&taco), saturated_share(&nominal));
     eprintln!(
-        "SITL mean tracking error (firmware estimate): TACO {:.4} m, nominal {:.4} m; true: TACO {:.4} m (max {:.4}), nominal {:.4} m (max {:.4})",
-        e_taco.mean_m, e_nominal.mean_m, true_taco.0, true_taco.1, true_nominal.0, true_nominal.1
+        "SITL mean tracking error (firmware estimate): TACO {:.4} m, nominal {:.4} m; true: TACO {:.4} m (max {:.4}), nominal {:.4} m (max {:.4}); samples with a motor at full PWM: TACO {:.1} %, nominal {:.1} %",
+        e_taco.mean_m,
+        e_nominal.mean_m,
+        true_taco.0,
+        true_taco.1,
+        true_nominal.0,
+        true_nominal.1,
+        100.0 * sat_taco,
+        100.0 * sat_nominal
     );
+    // The firmware's rate loop is quiet: no limit cycle driving the motors to full power.
+    for (name, f, sat) in [
+        ("TACO", &taco, sat_taco),
+        ("nominal", &nominal, sat_nominal),
+    ] {
+        assert!(
+            sat < 0.01,
+            "{name}: {:.1} % of the samples with a motor at full PWM (real-time: {}, {} IMU packets without a reply in time)",
+            100.0 * sat,
+            f.sitl.realtime,
+            f.sitl.imu_without_reply
+        );
+    }
     // The estimator (Kalman filter on noise-free motion capture) is close to the truth.
     assert!(
         (true_taco.0 - e_taco.mean_m).abs() < 0.01,
