@@ -181,8 +181,16 @@ fn fly(
     // Whatever is still in the air comes down (or the firmware's watchdog acts).
     std::thread::sleep(Duration::from_millis(2500));
     let t = sitl.telemetry();
+    if !t.realtime {
+        eprintln!(
+            "[{name}] WARNING: the firmware and the physics ran at normal priority ({}): on a loaded machine the flights lose their real-time timing (bridge README, SITL section)",
+            t.realtime_refused
+                .as_deref()
+                .unwrap_or("TACO_SITL_REALTIME=0")
+        );
+    }
     eprintln!(
-        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s), real-time {}{}): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), {} of {} IMU packets without a motor reply in time, late control steps {}, load {}",
+        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s), real-time {}{}): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), lockstep: {} of {} answers late, {} timeouts, at most {:.1} ms behind, late control steps {}, load {}",
         report.outcome,
         report.tracking_error,
         report.loop_stats,
@@ -202,8 +210,10 @@ fn fly(
         t.arm_requests,
         t.late_steps,
         t.max_lag_ms,
-        t.imu_without_reply,
+        t.late_replies,
         t.imu_sent,
+        t.reply_timeouts,
+        t.max_behind_ms,
         report.overruns,
         load_average(),
     );
@@ -344,10 +354,11 @@ fn sitl_flights_against_the_real_firmware() {
     ] {
         assert!(
             sat < 0.01,
-            "{name}: {:.1} % of the samples with a motor at full PWM (real-time: {}, {} IMU packets without a reply in time)",
+            "{name}: {:.1} % of the samples with a motor at full PWM (real-time: {}, {} late answers, {} timeouts)",
             100.0 * sat,
             f.sitl.realtime,
-            f.sitl.imu_without_reply
+            f.sitl.late_replies,
+            f.sitl.reply_timeouts
         );
     }
     // The estimator (Kalman filter on noise-free motion capture) is close to the truth.

@@ -23,6 +23,10 @@
 //! - every other packet of the firmware goes to the link, and the link's packets to the
 //!   firmware ([`wire::translate_uplink`] for the supervisor port).
 //!
+//! Once the stabilizer runs, each step waits for the firmware's answer to the previous IMU
+//! packet (lockstep, see [`physics`]), so the motors run on the command computed from the
+//! latest sample as on the vehicle, however the host schedules the firmware.
+//!
 //! The firmware process and the physics thread run in the real-time scheduling class
 //! (`SCHED_RR`, priority [`REALTIME_PRIORITY`]) where the OS grants it (root, `CAP_SYS_NICE`
 //! or an `RLIMIT_RTPRIO` of at least that; [`SitlConfig::realtime`]): they are the vehicle,
@@ -249,9 +253,12 @@ pub struct SitlTelemetry {
     /// Physics steps that started more than 2 ms late, and the largest delay, ms.
     pub late_steps: u64,
     pub max_lag_ms: f64,
-    /// IMU packets, while the motors ran, that the next step found no motor packet for: the
-    /// firmware's answer came later than 1 ms.
-    pub imu_without_reply: u64,
+    /// Steps that waited for the firmware's answer to the last IMU packet (it came later than
+    /// the next step was due), answers that did not come within [`REPLY_TIMEOUT`], and how far
+    /// the simulated time fell behind the wall clock, ms (see [`physics`]).
+    pub late_replies: u64,
+    pub reply_timeouts: u64,
+    pub max_behind_ms: f64,
     /// The firmware and the physics thread ran as real-time threads ([`SitlConfig::realtime`]
     /// and permitted); why not, where they did not.
     pub realtime: bool,
@@ -709,7 +716,63 @@ fn ground_contact(s: &mut VehicleState, ground_z_m: f64, tel: &mut SitlTelemetry
     }
 }
 
+/// What one pass over the firmware's datagrams found.
+struct Drained {
+    motor_packets: u64,
+}
+
+/// Handles everything the firmware sent so far: motor packets (the latest sets `pwm`), the
+/// gyro-calibration notice, and CRTP for the client (relayed unless the link is cut).
+fn drain(
+    shared: &Shared,
+    tel: &mut SitlTelemetry,
+    pwm: &mut [u16; 4],
+    fault: LinkFault,
+    t_s: f64,
+    downlink: &mpsc::UnboundedSender<Vec<u8>>,
+) -> Drained {
+    let mut buf = [0u8; 64];
+    let mut d = Drained { motor_packets: 0 };
+    while let Ok((n, from)) = shared.socket.recv_from(&mut buf) {
+        if from != shared.firmware_addr {
+            continue;
+        }
+        match wire::classify(&buf[..n]) {
+            FromFirmware::Motors(p) => {
+                *pwm = p;
+                tel.motor_packets += 1;
+                d.motor_packets += 1;
+            }
+            FromFirmware::GyroCalibrated => {
+                tel.gyro_calibrated_at_s.get_or_insert(t_s);
+            }
+            FromFirmware::Crtp(c) => {
+                if fault == LinkFault::None {
+                    let _ = downlink.send(c.to_vec());
+                    tel.to_client += 1;
+                } else {
+                    tel.lost_to_cut += 1;
+                }
+            }
+            FromFirmware::Handshake | FromFirmware::OtherSim(_) | FromFirmware::Malformed(_) => {}
+        }
+    }
+    d
+}
+
 /// The physics thread (see the module docs).
+///
+/// Once the stabilizer runs, the physics is in lockstep with it: the firmware answers every
+/// IMU packet with one motor packet (one stabilizer iteration per sensor packet, a motor
+/// packet per iteration: build patches 3 to 5), and each step waits for the answer to the
+/// previous IMU packet, at most [`REPLY_TIMEOUT`] after it was sent. So the motors always run
+/// on the command computed from the latest sample, as on the vehicle, however late the host
+/// schedules the firmware; a late answer stretches the simulated time a little instead of
+/// delaying the rate loop (a millisecond of delay there made it oscillate: bridge README,
+/// SITL section). The steps after a wait come faster (at least [`MIN_IMU_GAP`] apart) until
+/// the simulation is back on the wall clock; more than [`MAX_LOCKSTEP_LAG_STEPS`] behind, the
+/// steps due beyond that are integrated at once. A missing answer ends the lockstep until
+/// the next motor packet (the firmware stopped or lost the packet).
 fn physics(
     shared: &Shared,
     cfg: &SitlConfig,
@@ -722,7 +785,6 @@ fn physics(
     let ground_z_m = cfg.start_pos_world_m[2];
     let pose_every = ((cfg.pose_period_s / IMU_PERIOD_S).round() as u64).max(1);
     let mut pwm = [0u16; 4];
-    let mut buf = [0u8; 64];
     let mut cut_since: Option<Instant> = None;
     let start = Instant::now();
     let send = |d: &[u8]| {
@@ -731,6 +793,17 @@ fn physics(
     let mut k: u64 = 0;
     let mut last_imu: Option<Instant> = None;
     let mut running = false;
+    // In lockstep, and the IMU packets sent since that the firmware has not answered yet.
+    let mut lockstep = false;
+    let mut owed: u64 = 0;
+    // A real-time thread's sleep ends on time (no timer slack): it spins only briefly, and
+    // a spinning real-time thread would take the processor from everything else.
+    let realtime = shared.tel().realtime;
+    let (spin, start_up_spin) = if realtime {
+        (REALTIME_SPIN, REALTIME_SPIN)
+    } else {
+        (SPIN, START_UP_SPIN)
+    };
     loop {
         if shared.stop.load(Ordering::Acquire) {
             return;
@@ -747,46 +820,50 @@ fn physics(
             START_UP_IMU_GAP
         };
         let due = last_imu.map_or(due, |l| due.max(l + gap));
-        let lag_ms = wait_until(due, if running { SPIN } else { START_UP_SPIN });
-        let now = Instant::now();
-        let behind = now.saturating_duration_since(start).as_secs_f64() / IMU_PERIOD_S;
-        let steps = ((behind.floor() as u64 + 1).saturating_sub(k)).clamp(1, MAX_CATCH_UP_STEPS);
+        let lag_ms = wait_until(due, if running { spin } else { start_up_spin });
         let fault = shared.switch.get();
         let t_s = shared.t0.elapsed().as_secs_f64();
+        // The firmware's answers; in lockstep, the one to the last IMU packet.
+        let mut waited = false;
+        loop {
+            let d = drain(shared, &mut shared.tel(), &mut pwm, fault, t_s, downlink);
+            if d.motor_packets > 0 {
+                lockstep = true;
+            }
+            owed = owed.saturating_sub(d.motor_packets);
+            if !lockstep || owed == 0 {
+                break;
+            }
+            if last_imu.is_some_and(|l| l.elapsed() >= REPLY_TIMEOUT) {
+                shared.tel().reply_timeouts += 1;
+                lockstep = false;
+                owed = 0;
+                break;
+            }
+            waited = true;
+            std::thread::sleep(REPLY_POLL);
+        }
+        let now = Instant::now();
+        let behind = now.saturating_duration_since(start).as_secs_f64() / IMU_PERIOD_S;
+        let lead = (behind.floor() as u64 + 1).saturating_sub(k);
+        let steps = if lockstep {
+            lead.saturating_sub(MAX_LOCKSTEP_LAG_STEPS)
+                .clamp(1, MAX_CATCH_UP_STEPS)
+        } else {
+            lead.clamp(1, MAX_CATCH_UP_STEPS)
+        };
         let mut tel = shared.tel();
-        let motor_packets_before = tel.motor_packets;
         if lag_ms > 2.0 {
             tel.late_steps += 1;
         }
         tel.max_lag_ms = tel.max_lag_ms.max(lag_ms);
-        // Everything the firmware sent since the last step.
-        while let Ok((n, from)) = shared.socket.recv_from(&mut buf) {
-            if from != shared.firmware_addr {
-                continue;
-            }
-            match wire::classify(&buf[..n]) {
-                FromFirmware::Motors(p) => {
-                    pwm = p;
-                    tel.motor_packets += 1;
-                }
-                FromFirmware::GyroCalibrated => {
-                    tel.gyro_calibrated_at_s.get_or_insert(t_s);
-                }
-                FromFirmware::Crtp(d) => {
-                    if fault == LinkFault::None {
-                        let _ = downlink.send(d.to_vec());
-                        tel.to_client += 1;
-                    } else {
-                        tel.lost_to_cut += 1;
-                    }
-                }
-                FromFirmware::Handshake
-                | FromFirmware::OtherSim(_)
-                | FromFirmware::Malformed(_) => {}
-            }
+        if waited {
+            tel.late_replies += 1;
         }
-        if pwm.iter().any(|p| *p > 0) && tel.motor_packets == motor_packets_before {
-            tel.imu_without_reply += 1;
+        if running {
+            tel.max_behind_ms = tel
+                .max_behind_ms
+                .max(lead.saturating_sub(1) as f64 * IMU_PERIOD_S * 1e3);
         }
         // The physics steps due, on the latest motor command; one IMU packet.
         let cmd = rotor_commands_rad_s(&cfg.params, pwm);
@@ -813,6 +890,9 @@ fn physics(
         send(&wire::imu_packet(f, state.omega_body_rad_s));
         last_imu = Some(Instant::now());
         tel.imu_sent += 1;
+        if lockstep {
+            owed += 1;
+        }
         // Poses only once the stabilizer runs: poses during the firmware's start-up hung it
         // before its gyroscope calibration in 2 of 6 starts (the Python probe, one IMU packet
         // per ms and a pose every 10 ms).
@@ -854,6 +934,13 @@ fn physics(
     }
 }
 
+/// How long a step waits for the firmware's answer to the last IMU packet (see [`physics`];
+/// it normally comes within 0.9 ms).
+pub const REPLY_TIMEOUT: Duration = Duration::from_millis(10);
+/// In lockstep, how far the simulation may fall behind the wall clock, steps, before the
+/// steps beyond are integrated at once.
+const MAX_LOCKSTEP_LAG_STEPS: u64 = 20;
+
 /// The shortest time between two IMU packets (see [`physics`]), and before the firmware's
 /// stabilizer runs.
 const MIN_IMU_GAP: Duration = Duration::from_micros(500);
@@ -865,6 +952,10 @@ const SPIN: Duration = Duration::from_micros(150);
 
 /// Until the stabilizer runs, the wait only spins (a steady 1 kHz from the first packet).
 const START_UP_SPIN: Duration = Duration::from_millis(2);
+/// The spin of a real-time physics thread, from start-up on.
+const REALTIME_SPIN: Duration = Duration::from_micros(30);
+/// How often a step waiting for the firmware's answer looks for it.
+const REPLY_POLL: Duration = Duration::from_micros(20);
 
 /// Sleeps, then spins for the last `spin`, until `due`; returns how late it is already, ms.
 fn wait_until(due: Instant, spin: Duration) -> f64 {
