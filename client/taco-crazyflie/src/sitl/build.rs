@@ -19,20 +19,29 @@
 //!    motor timers itself, a fraction of a millisecond after the IMU sample. In the fork the
 //!    stabilizer hands its motor packet to the CRTP TX queue (`crtpSendPacket`,
 //!    `src/modules/src/power_distribution_sitl.c`), and sends at most one per FreeRTOS tick;
-//!    the received IMU packet likewise waits in the CRTP RX queue. The TX and RX tasks, the
-//!    socket task and the Kalman task all run at priority 2, time-sliced on the 1 ms tick,
-//!    and the socket task holds its slice blocked in `poll`, so each direction waited up to a
-//!    tick: the reply to an IMU packet came 0.93 ms after it (median; a third after more than
-//!    1 ms, half of the IMU packets got none), which missed the next physics step. That delay
-//!    in the 500 Hz rate loop (its derivative term unfiltered, `pid_rate.*_kd` 2.5) kept it
-//!    in a 50 Hz limit cycle of ±17 °/s that drove the motors from 0 to full PWM, and the
-//!    figure-8 with TACO's stiffer position gains tracked 14–32 cm instead of 3 (bridge
-//!    README, SITL section). The copy sends the motor packet from the stabilizer straight to
-//!    the socket (3: `socketlinkSendNow` in `src/hal/src/socketlink.c`, 4: its call in
-//!    `motorsSetRatio`), every stabilizer iteration (5: no once-per-tick gate), and
-//! 6. the socket task yields after queueing a received packet, so the RX task dispatches it
-//!    at once instead of at the next tick. The reply now comes 0.3 ms after the IMU packet
-//!    (median, 99 % within 0.9 ms) and the rate loop is quiet.
+//!    the TX task runs at priority 2, time-sliced on the 1 ms tick with the socket, RX and
+//!    Kalman tasks. The answer to an IMU packet came 0.93 ms after it (median; a third after
+//!    more than 1 ms, half of the IMU packets got none), too late for the next physics step.
+//!    That delay in the 500 Hz rate loop (its derivative term unfiltered, `pid_rate.*_kd`
+//!    2.5) kept it in a 50 Hz limit cycle of ±17 °/s that drove the motors between 0 and full
+//!    PWM, and the figure-8 with TACO's stiffer position gains tracked 14–32 cm instead of 3
+//!    (bridge README, SITL section). The copy sends the motor packet from the stabilizer
+//!    straight to the socket (3: `socketlinkSendNow` in `src/hal/src/socketlink.c`, 4: its
+//!    call in `motorsSetRatio`), every stabilizer iteration (5: no once-per-tick gate).
+//! 6. to 8. **The socket task.** It waits for packets in `poll(2)`, which FreeRTOS cannot
+//!    see: to FreeRTOS the task is running. At the fork's priority 2 it held the processor
+//!    from every task below it (the log and parameter tasks and the timer task that starts
+//!    the log blocks at 1, the platform and link services at 0) except while it slept a tick
+//!    after each `poll` that the tick signal interrupted, and a packet that came meanwhile
+//!    waited for the next tick; when the idle task had the processor it spun (`cf2` took
+//!    1.35 cores). So the state log came late or not at all whenever the IMU packets' phase
+//!    to the tick kept the socket task out of its sleeps: flights landed on a stale estimate
+//!    (0.2 s without a sample). The copy's socket task has the lowest priority (6: 0), so
+//!    every other task preempts it at the next tick and it receives whenever nothing else
+//!    has work, and a received packet hands the processor to the RX task at once (its
+//!    priority is higher); an interrupted `poll` is polled again at once (7); the idle task
+//!    yields to it (8: `configIDLE_SHOULD_YIELD`). The answer to an IMU packet now comes
+//!    within a millisecond and `cf2` takes 0.7 cores.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -52,7 +61,7 @@ pub struct Patch {
 }
 
 /// The patches (see the module docs).
-pub const PATCHES: [Patch; 6] = [
+pub const PATCHES: [Patch; 8] = [
     Patch {
         file: PROTOCOL_HEADER,
         from: "#define CRTP_PROTOCOL_VERSION 7\n",
@@ -91,8 +100,18 @@ int socketlinkSendNow(const CRTPPacket *p)\n\
     },
     Patch {
         file: "src/hal/src/socketlink.c",
-        from: "        xQueueSend(crtpPacketDelivery, &p, 0);\n",
-        to: "        xQueueSend(crtpPacketDelivery, &p, 0);\n        taskYIELD(); /* taco SITL: the RX task dispatches it now, not at the next tick */\n",
+        from: "              USBLINK_TASK_STACKSIZE, NULL, USBLINK_TASK_PRI-1, NULL);\n",
+        to: "              USBLINK_TASK_STACKSIZE, NULL, tskIDLE_PRIORITY, NULL); /* taco SITL: was USBLINK_TASK_PRI-1 */\n",
+    },
+    Patch {
+        file: "src/hal/src/socketlink.c",
+        from: "      vTaskDelay(M2T(1));\n",
+        to: "      if (errno != EINTR) { vTaskDelay(M2T(1)); } /* taco SITL: EINTR polls again at once */\n",
+    },
+    Patch {
+        file: "src/config/FreeRTOSConfig.h",
+        from: "#define configIDLE_SHOULD_YIELD\t\t0\n",
+        to: "#define configIDLE_SHOULD_YIELD\t\t1 /* taco SITL: the idle task yields to the socket task */\n",
     },
 ];
 
