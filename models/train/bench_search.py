@@ -137,11 +137,152 @@ class TorchSearch:
         return best_g.numpy(), best_c.numpy(), best_j.numpy()
 
 
+class TorchCascade(TorchSearch):
+    """The cascade search of server/taco-tuner `cascade_search` in torch ops: the random-search
+    rounds on the screening model, the anchors (current gains, nominal gains) and N_r
+    perturbations of the current gains in round 0, then the `confirm` best screened
+    candidates plus the anchors on the full model, which picks."""
+
+    NOMINAL = (6.5, 6.5, 15.0, 4.0, 4.0, 9.0, 544.0, 46.64)
+
+    def __init__(self, screen: TacoMLP, full: TacoMLP, bounds, n_uniform, n_perturb, iterations,
+                 perturbation_std, confirm, seed=0):
+        super().__init__(screen, bounds, n_uniform, n_perturb, iterations, perturbation_std,
+                         seed)
+        self.full = full.eval()
+        self.confirm = confirm
+        self.screen_rows = 0
+
+    @torch.inference_mode()
+    def __call__(self, context: np.ndarray, weights: np.ndarray, current: np.ndarray):
+        ctx = torch.from_numpy(np.ascontiguousarray(context, dtype=np.float32))
+        w = torch.from_numpy(np.ascontiguousarray(weights, dtype=np.float32))
+        cur = torch.from_numpy(np.ascontiguousarray(current, dtype=np.float32))
+        v, dc = ctx.shape
+        nominal = torch.tensor(self.NOMINAL).clamp(self.lo, self.hi).expand(v, NUM_GAINS)
+        anchors = torch.stack([cur, nominal], dim=1)                       # [V, 2, 8]
+        seen_g, seen_j = [], []
+        best_g, best_j = cur, torch.full((v,), float("inf"))
+        for rnd in range(self.iterations + 1):
+            centre = cur if rnd == 0 else best_g
+            noise = torch.randn(v, self.n_perturb, NUM_GAINS, generator=self.gen)
+            pert = (centre[:, None, :] + noise * (self.std * self.width)).clamp(self.lo, self.hi)
+            parts = ([anchors] if rnd == 0 else []) + [pert, self._uniform(v, self.n_uniform)]
+            g = torch.cat(parts, dim=1)
+            per = g.shape[1]
+            x = torch.cat([g, ctx[:, None, :].expand(v, per, dc)], dim=2).reshape(v * per, -1)
+            j = (self.model(x).reshape(v, per, -1) * w[:, None, :]).sum(dim=2)
+            j = torch.where(torch.isfinite(j), j, torch.inf)
+            j_min, arg = j.min(dim=1)
+            better = j_min < best_j
+            best_g = torch.where(better[:, None], g[torch.arange(v), arg], best_g)
+            best_j = torch.where(better, j_min, best_j)
+            k0 = 2 if rnd == 0 else 0                                      # anchors go as such
+            seen_g.append(g[:, k0:])
+            seen_j.append(j[:, k0:])
+            self.forward_passes += 1
+            self.screen_rows += v * per
+        g_all, j_all = torch.cat(seen_g, dim=1), torch.cat(seen_j, dim=1)
+        top = torch.topk(j_all, self.confirm, dim=1, largest=False).indices
+        g_top = torch.gather(g_all, 1, top[:, :, None].expand(v, self.confirm, NUM_GAINS))
+        g = torch.cat([anchors, g_top], dim=1)
+        per = g.shape[1]
+        x = torch.cat([g, ctx[:, None, :].expand(v, per, dc)], dim=2).reshape(v * per, -1)
+        c = self.full(x).reshape(v, per, -1)
+        j = (c * w[:, None, :]).sum(dim=2)
+        j = torch.where(torch.isfinite(j), j, torch.inf)
+        j_min, arg = j.min(dim=1)
+        idx = torch.arange(v)
+        self.forward_passes += 1
+        self.rows += v * per
+        return g[idx, arg].numpy(), c[idx, arg].numpy(), j_min.numpy()
+
+
+def bench_torch_cascade(search: TorchCascade, contexts, weights, current, requests: int,
+                        warmup: int):
+    samples = []
+    out = None
+    for r in range(warmup + requests):
+        ctx = contexts[r % len(contexts)]
+        t0 = time.perf_counter_ns()
+        out = search(ctx, weights, current)
+        if r >= warmup:
+            samples.append(time.perf_counter_ns() - t0)
+    return samples, out
+
+
+def cascade_main(args) -> dict:
+    """`--mode cascade`: the torch cascade against onnxruntime on the same two models."""
+    with open(args.metadata) as f:
+        meta = json.load(f)
+    screen_meta_path = os.path.join(os.path.dirname(args.metadata), meta["screen_model"])
+    with open(screen_meta_path) as f:
+        smeta = json.load(f)
+    full = load_model(os.path.join(os.path.dirname(args.metadata), meta["onnx"]))
+    screen = load_model(os.path.join(os.path.dirname(screen_meta_path), smeta["onnx"]))
+    bounds = np.asarray(meta["gain_bounds"], dtype=np.float64)
+    n_uniform, n_perturb, iterations, confirm = (int(x) for x in args.budget.split(","))
+    v = args.vehicles
+    fixture = os.path.join(MODELS, "fixtures", os.path.splitext(meta["onnx"])[0] + "_parity.json")
+    with open(fixture) as f:
+        ctx_pool = np.asarray(json.load(f)["inputs"], dtype=np.float32)[:, NUM_GAINS:]
+    contexts = [np.stack([ctx_pool[(r * v + i) % len(ctx_pool)] for i in range(v)])
+                for r in range(len(ctx_pool))]
+    weights = np.tile(np.asarray(meta["default_cost_weights"], dtype=np.float32), (v, 1))
+    current = np.tile(np.asarray(TorchCascade.NOMINAL, dtype=np.float32) * 1.1, (v, 1))
+    current = np.clip(current, bounds[:, 0], bounds[:, 1]).astype(np.float32)
+    results = []
+    for t in [int(x) for x in args.threads.split(",") if x.strip()]:
+        torch.set_num_threads(t)
+        la0 = load()
+        search = TorchCascade(screen, full, bounds, n_uniform, n_perturb, iterations, args.std,
+                              confirm, seed=args.seed)
+        samples, (bg, bc, bj) = bench_torch_cascade(search, contexts, weights, current,
+                                                    args.requests, args.warmup)
+        n = args.warmup + args.requests
+        results.append({"threads": t, "torch_cascade": summary_ms(samples),
+                        "screen_rows_per_request": search.screen_rows / n,
+                        "full_rows_per_request": search.rows / n,
+                        "forward_passes_per_request": search.forward_passes / n,
+                        "loadavg_before": la0, "loadavg_after": load()})
+    flops = (mlp_flops_per_row(screen), mlp_flops_per_row(full))
+    out = {"what": "cascade search in PyTorch (CPU, float32)",
+           "budget": {"uniform_samples": n_uniform, "perturbations": n_perturb,
+                      "iterations": iterations, "confirm": confirm,
+                      "perturbation_std": args.std},
+           "vehicles": v, "mlp_flops_per_row": {"screen": flops[0], "full": flops[1]},
+           "env": {"torch": torch.__version__, "python": platform.python_version()},
+           "results": results}
+    print(f"cascade N={n_uniform} N_r={n_perturb} iterations={iterations} confirm={confirm}; "
+          f"{v} vehicle(s); screen {flops[0] / 1e3:.1f} kFLOP/row, full {flops[1] / 1e6:.3f} "
+          "MFLOP/row\n")
+    print("| threads | torch cascade p50 / p99 / mean (ms) | screen + full rows | passes |")
+    print("|---|---|---|---|")
+    for r in results:
+        s_ = r["torch_cascade"]
+        print(f"| {r['threads']} | {s_['p50_ms']:.2f} / {s_['p99_ms']:.2f} / {s_['mean_ms']:.2f} "
+              f"| {r['screen_rows_per_request']:.0f} + {r['full_rows_per_request']:.0f} "
+              f"| {r['forward_passes_per_request']:.0f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+            f.write("\n")
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
 
 def load_model(checkpoint: str) -> TacoMLP:
+    """The module of a training checkpoint, or of an exported ONNX file (its initializers are
+    the state dict: the export keeps the names)."""
+    if checkpoint.endswith(".onnx"):
+        import onnx
+        from onnx import numpy_helper
+        proto = onnx.load(checkpoint)
+        return taco_mlp_from_state({i.name: numpy_helper.to_array(i)
+                                    for i in proto.graph.initializer})
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
     return taco_mlp_from_state(state)
 
@@ -252,11 +393,17 @@ def main(argv=None) -> dict:
     p.add_argument("--budget", default="256,256,2", help="N,N_r,iterations")
     p.add_argument("--std", type=float, default=0.05, help="perturbation_std")
     p.add_argument("--metadata", default=os.path.join(MODELS, "full.json"))
-    p.add_argument("--checkpoint", default="/work/runs/full/checkpoint.pt")
+    p.add_argument("--checkpoint", default="/work/runs/full/checkpoint.pt",
+                   help="training checkpoint, or the exported .onnx (its initializers)")
+    p.add_argument("--mode", choices=("full", "cascade"), default="full",
+                   help="cascade: --budget is N,N_r,iterations,confirm and the metadata's "
+                        "screen_model is the screen")
     p.add_argument("--gemm-reps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
+    if args.mode == "cascade":
+        return cascade_main(args)
 
     threads = [int(t) for t in args.threads.split(",") if t.strip()]
     n_uniform, n_perturb, iterations = (int(v) for v in args.budget.split(","))

@@ -101,13 +101,22 @@ def search_budget(
     perturbations: int = 0,
     iterations: int = 0,
     perturbation_std: float = 0.0,
+    mode: str | None = None,
+    confirm_candidates: int = 0,
 ) -> pb.SearchBudget:
-    """A SearchBudget; zero fields take the server's defaults."""
+    """A SearchBudget; zero fields take the server's defaults. ``mode``: None (the server's
+    default), "full" or "cascade" (GetModelInfo's ``search_modes``)."""
+    modes = {None: pb.SEARCH_MODE_UNSPECIFIED, "full": pb.SEARCH_MODE_FULL,
+             "cascade": pb.SEARCH_MODE_CASCADE}
+    if mode not in modes:
+        raise ValueError(f"mode: expected one of None, 'full', 'cascade', got {mode!r}")
     return pb.SearchBudget(
         uniform_samples=uniform_samples,
         perturbations=perturbations,
         iterations=iterations,
         perturbation_std=perturbation_std,
+        mode=modes[mode],
+        confirm_candidates=confirm_candidates,
     )
 
 
@@ -215,14 +224,18 @@ def vehicle_query(
     trajectory: Any = None,
     time_s: float | None = None,
     weights: Any = None,
+    current_gains: Any = None,
 ) -> pb.VehicleQuery:
     """One vehicle's question: its state and one reference, a 21 × 3 ``lookahead`` or a
     ``trajectory`` (PiecewisePolynomial / pieces, sampled at ``time_s``; or a
-    TrajectoryReference). ``weights``: 8 cost weights, the model's defaults when None."""
+    TrajectoryReference). ``weights``: 8 cost weights, the model's defaults when None.
+    ``current_gains``: the gains the vehicle flies now (the cascade search's warm start)."""
     q = pb.VehicleQuery(vehicle_id=vehicle_id, state=_state(state))
     _set_reference(q, lookahead, trajectory, time_s)
     if weights is not None:
         q.weights.CopyFrom(cost_weights(weights))
+    if current_gains is not None:
+        q.current_gains.CopyFrom(gains(current_gains))
     return q
 
 

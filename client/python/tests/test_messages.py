@@ -12,6 +12,7 @@ from taco_client import (
     pb,
     piecewise_polynomial,
     polynomial_piece,
+    search_budget,
     state,
     tune_request,
     vehicle_query,
@@ -73,3 +74,15 @@ def test_pieces_and_stream_requests():
     r = tune_request(7, vehicle_query("a", state(), lookahead=[[0, 0, 0]] * 21), seed=3)
     assert (r.sequence, r.seed, r.HasField("budget")) == (7, 3, False)
     assert not tune_request(8, r.query).HasField("seed")
+
+
+
+def test_budget_mode_and_current_gains():
+    b = search_budget(mode="cascade", confirm_candidates=4)
+    assert b.mode == pb.SEARCH_MODE_CASCADE and b.confirm_candidates == 4
+    assert search_budget().mode == pb.SEARCH_MODE_UNSPECIFIED
+    with pytest.raises(ValueError, match="mode"):
+        search_budget(mode="fastest")
+    q = vehicle_query("cf1", state(), lookahead=[[0.0, 0.0, 0.0]] * 21,
+                      current_gains=[6.5, 6.5, 15.0, 4.0, 4.0, 9.0, 544.0, 46.64])
+    assert q.HasField("current_gains") and q.current_gains.k_r == 544.0

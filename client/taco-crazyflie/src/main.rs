@@ -217,6 +217,7 @@ fn budget(cli: &Cli) -> Option<BudgetRequest> {
         perturbations: cli.perturbations,
         iterations: cli.iterations,
         perturbation_std: None,
+        ..BudgetRequest::default()
     }
     .overrides()
 }

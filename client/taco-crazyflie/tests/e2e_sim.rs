@@ -46,6 +46,7 @@ fn budget() -> Option<BudgetRequest> {
         perturbations: Some(32),
         iterations: Some(1),
         perturbation_std: None,
+        ..BudgetRequest::default()
     })
 }
 

@@ -177,6 +177,7 @@ impl<T: Tuner> GainLoop<T> {
                 let request = TuneRequest {
                     vehicle_id: self.ids[i].clone(),
                     snapshot: fleet.observe(i),
+                    current_gains: Some(self.schedulers[i].gains()),
                     timeout: Duration::from_secs_f64(t.timeout_s),
                 };
                 let (tuner, tx, seq) = (self.tuner.clone(), self.tx.clone(), t.seq);

@@ -68,8 +68,19 @@ pub fn classify(code: tonic::Code) -> Failure {
     }
 }
 
-/// A snapshot as a wire query (the reference as a lookahead).
-pub fn query_to_pb(vehicle_id: &str, s: &Snapshot) -> pb::VehicleQuery {
+/// The gains of an OptimizeGains answer's first choice (`None` if missing or malformed).
+pub fn first_choice_gains(resp: &pb::OptimizeGainsResponse) -> Option<Gains> {
+    let g = resp.choices.first()?.gains?;
+    taco_proto::gains_from_pb(Some(g), "gains").ok()
+}
+
+/// A snapshot as a wire query (the reference as a lookahead), with the gains flown now when
+/// known.
+pub fn query_to_pb(
+    vehicle_id: &str,
+    s: &Snapshot,
+    current_gains: Option<Gains>,
+) -> pb::VehicleQuery {
     taco_proto::vehicle_query_to_pb(&VehicleQuery {
         vehicle_id: vehicle_id.to_string(),
         obs: Observation {
@@ -80,6 +91,7 @@ pub fn query_to_pb(vehicle_id: &str, s: &Snapshot) -> pb::VehicleQuery {
         },
         lookahead: s.lookahead_m,
         weights: None,
+        current_gains,
     })
 }
 
@@ -423,7 +435,11 @@ pub fn tune_error(e: &CallError, elapsed: Duration) -> TuneError {
 impl Tuner for GrpcTuner {
     async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
         let t0 = Instant::now();
-        let q = query_to_pb(&request.vehicle_id, &request.snapshot);
+        let q = query_to_pb(
+            &request.vehicle_id,
+            &request.snapshot,
+            request.current_gains,
+        );
         let r = self
             .optimize(vec![q], request.timeout)
             .await
@@ -582,7 +598,7 @@ mod tests {
             omega_body_rad_s: [0.01, 0.02, 0.03],
             lookahead_m: std::array::from_fn(|k| [k as f64 * 0.01, 0.0, -0.5]),
         };
-        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s)).unwrap();
+        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s, None)).unwrap();
         assert_eq!(q.vehicle_id, "cf7");
         assert_eq!(q.obs.vel_world_m_s, s.vel_world_m_s);
         assert_eq!(q.obs.pos_world_m, Some(s.pos_world_m));

@@ -151,6 +151,7 @@ mod tests {
         let ask = |s| TuneRequest {
             vehicle_id: "v".into(),
             snapshot: s,
+            current_gains: None,
             timeout: Duration::from_millis(100),
         };
         let inside = rt.block_on(g.tune(ask(snap(0.2, 1.2)))).unwrap();

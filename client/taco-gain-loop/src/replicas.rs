@@ -349,7 +349,11 @@ impl ReplicaSet {
 impl Tuner for ReplicaSet {
     async fn tune(&self, request: TuneRequest) -> Result<TuneReply, TuneError> {
         let t0 = Instant::now();
-        let q = query_to_pb(&request.vehicle_id, &request.snapshot);
+        let q = query_to_pb(
+            &request.vehicle_id,
+            &request.snapshot,
+            request.current_gains,
+        );
         let (r, _) = self
             .call(request.timeout, |_, t, left| {
                 let q = q.clone();

@@ -45,6 +45,8 @@ impl Snapshot {
 pub struct TuneRequest {
     pub vehicle_id: String,
     pub snapshot: Snapshot,
+    /// The gains the vehicle flies now (the server's cascade search starts from them).
+    pub current_gains: Option<Gains>,
     /// The tuner must give up after this long (the reply would be ignored anyway).
     pub timeout: Duration,
 }

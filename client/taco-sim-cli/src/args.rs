@@ -2,7 +2,7 @@
 //! parsers of the command line.
 
 use anyhow::Result;
-use taco_core::{BudgetRequest, Gains};
+use taco_core::{BudgetRequest, Gains, SearchMode};
 use taco_gain_loop::scheduler::SchedulerConfig;
 use taco_sim::dynamics::{Integrator, Model};
 
@@ -100,6 +100,17 @@ pub struct BudgetArgs {
     pub perturbations: Option<usize>,
     #[arg(long)]
     pub iterations: Option<usize>,
+    /// Search mode: `full` (every candidate on the model) or `cascade` (screened, the best
+    /// re-evaluated on the model; needs a server whose model ships a screening model).
+    #[arg(long, value_parser = parse_search_mode)]
+    pub search_mode: Option<SearchMode>,
+    /// Cascade: screened candidates re-evaluated on the model.
+    #[arg(long)]
+    pub confirm: Option<usize>,
+}
+
+fn parse_search_mode(s: &str) -> Result<SearchMode, String> {
+    SearchMode::from_name(s).ok_or_else(|| format!("`{s}`: expected full or cascade"))
 }
 
 impl BudgetArgs {
@@ -110,6 +121,8 @@ impl BudgetArgs {
             perturbations: self.perturbations,
             iterations: self.iterations,
             perturbation_std: None,
+            mode: self.search_mode,
+            confirm: self.confirm,
         }
         .overrides()
     }

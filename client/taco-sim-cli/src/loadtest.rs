@@ -18,7 +18,7 @@ use taco_core::BudgetRequest;
 use tokio::time::Instant;
 
 use crate::queries::QueryPool;
-use taco_gain_loop::grpc::{ClientSecurity, GrpcTuner, query_to_pb};
+use taco_gain_loop::grpc::{ClientSecurity, GrpcTuner, first_choice_gains, query_to_pb};
 use taco_gain_loop::replicas::{ReplicaOptions, ReplicaSet, ReplicaStats};
 use taco_gain_loop::stats::{Summary, cpu_seconds};
 
@@ -169,6 +169,9 @@ pub async fn loadtest(
         tasks.push(tokio::spawn(async move {
             let mut rec = Record::default();
             let id = format!("lt{v}");
+            // The gains this vehicle flies: the last answer (sent with every request, as the
+            // gain loop does).
+            let mut current: Option<taco_core::Gains> = None;
             for k in 0u32.. {
                 let at = t0 + phase + period * k;
                 if at >= end {
@@ -177,7 +180,7 @@ pub async fn loadtest(
                 tokio::time::sleep_until(at).await;
                 let sent = Instant::now();
                 rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
-                let q = query_to_pb(&id, pool.get(v, u64::from(k)));
+                let q = query_to_pb(&id, pool.get(v, u64::from(k)), current);
                 rec.sent += 1;
                 let r = replicas
                     .call(deadline, |_, t, left| {
@@ -190,6 +193,7 @@ pub async fn loadtest(
                     Ok((resp, _)) => {
                         rec.ok += 1;
                         rec.latency_ms.push((lat.as_secs_f64() * 1e3) as f32);
+                        current = first_choice_gains(&resp).or(current);
                         if let Some(t) = resp.timing {
                             rec.compute_ms.push(t.compute_ms as f32);
                         }
@@ -355,7 +359,7 @@ pub async fn latency(
 ) -> LatencyReport {
     let (mut lat, mut comp, mut errors) = (Vec::new(), Vec::new(), 0);
     for k in 0..warmup + requests {
-        let q = query_to_pb("latency", pool.get(k, k as u64));
+        let q = query_to_pb("latency", pool.get(k, k as u64), None);
         let t = Instant::now();
         let r = tuner.optimize(vec![q], timeout).await;
         let ms = t.elapsed().as_secs_f64() * 1e3;

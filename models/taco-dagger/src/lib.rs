@@ -172,6 +172,7 @@ impl GainPolicy for TunerPolicy {
                     self.cfg.seed,
                     f.state_index.wrapping_mul(REPLAN_STRIDE) + f.replan % REPLAN_STRIDE,
                 ),
+                current: None,
             });
             asked.push(i);
         }

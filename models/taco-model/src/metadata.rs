@@ -26,6 +26,11 @@ pub struct ModelMetadata {
     /// see [`CostGradient`](crate::CostGradient).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grad_onnx: Option<String>,
+    /// Optional screening model (`X_screen.json`, a small model distilled from this one, with
+    /// the same input layout, outputs and gain bounds), relative to the metadata file; the
+    /// server's cascade search ranks candidates on it (issue 14).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub screen_model: Option<String>,
     pub input_name: String,
     pub output_name: String,
     pub input_dim: usize,
@@ -256,6 +261,25 @@ impl ModelMetadata {
     pub fn onnx_path(&self, json_path: &Path) -> PathBuf {
         let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
         dir.join(&self.onnx)
+    }
+
+    /// The screening model's metadata file (`screen_model`), if any, resolved like
+    /// [`onnx_path`](Self::onnx_path).
+    pub fn screen_model_path(&self, json_path: &Path) -> Option<PathBuf> {
+        let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
+        self.screen_model.as_ref().map(|g| dir.join(g))
+    }
+
+    /// FLOPs of one forward row (2 per multiply-add of the dense layers), from the hidden
+    /// widths recorded in `training.hidden`; `None` when the metadata does not record them.
+    pub fn flops_per_row(&self) -> Option<f64> {
+        let hidden = self.training.get("hidden")?.as_array()?;
+        let mut dims = vec![self.input_dim];
+        for h in hidden {
+            dims.push(usize::try_from(h.as_u64()?).ok()?);
+        }
+        dims.push(NUM_MEASURES);
+        Some(dims.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum())
     }
 
     /// The gradient graph (`grad_onnx`), if any, resolved like [`onnx_path`](Self::onnx_path).

@@ -1,5 +1,6 @@
-//! Parity of the shipped models (models/{full,notraj}.json + models/fixtures/*_parity.json)
-//! with their PyTorch outputs.
+//! Parity of the shipped models (models/{full,notraj,full_screen}.json +
+//! models/fixtures/*_parity.json) with their PyTorch outputs; full_screen is the Full model's
+//! screening model (kind "full", named by full.json's `screen_model`).
 //!
 //! Until the trained models land, a missing model is reported and the test passes. A model
 //! that exists (json or onnx) must load and match its fixture, or the test fails.
@@ -16,7 +17,11 @@ const REQUIRE_SHIPPED: bool = true;
 /// Checks every shipped model present in `dir`; returns how many were checked.
 fn check_shipped(dir: &Path, require: bool) -> usize {
     let mut checked = 0;
-    for name in ["full", "notraj"] {
+    for (name, kind) in [
+        ("full", "full"),
+        ("notraj", "notraj"),
+        ("full_screen", "full"),
+    ] {
         let json = dir.join(format!("{name}.json"));
         let onnx = dir.join(format!("{name}.onnx"));
         let fixture = dir.join(format!("fixtures/{name}_parity.json"));
@@ -41,7 +46,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
             fixture.display()
         );
         let mut p = common::load(&json);
-        assert_eq!(p.kind().name(), name, "{}: metadata name", json.display());
+        assert_eq!(p.kind().name(), kind, "{}: metadata name", json.display());
         let parity = common::read_parity(&fixture);
         let worst = common::check_parity(&mut p, &parity, &format!("shipped {name}"));
         eprintln!(
@@ -56,7 +61,13 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
 #[test]
 fn shipped_models_match_pytorch() {
     let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
-    eprintln!("shipped models checked: {n}/2");
+    eprintln!("shipped models checked: {n}/3");
+    let full = common::load(&common::manifest_dir().join("../full.json"));
+    assert_eq!(
+        full.metadata().screen_model.as_deref(),
+        Some("full_screen.json"),
+        "full.json names its screening model"
+    );
 }
 
 /// A models/ look-alike built from the tiny fixtures, in a temp dir.
@@ -64,20 +75,25 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("taco-model-shipped-{tag}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join("fixtures")).unwrap();
-    for name in ["full", "notraj"] {
+    // The screening model's stand-in is tiny_full.
+    for (name, src) in [
+        ("full", "full"),
+        ("notraj", "notraj"),
+        ("full_screen", "full"),
+    ] {
         std::fs::copy(
-            common::fixture(&format!("tiny_{name}.onnx")),
+            common::fixture(&format!("tiny_{src}.onnx")),
             dir.join(format!("{name}.onnx")),
         )
         .unwrap();
         let read = |f: &str| -> Value {
             serde_json::from_str(&std::fs::read_to_string(common::fixture(f)).unwrap()).unwrap()
         };
-        let mut meta = read(&format!("tiny_{name}.json"));
+        let mut meta = read(&format!("tiny_{src}.json"));
         meta["onnx"] = json!(format!("{name}.onnx"));
         std::fs::write(dir.join(format!("{name}.json")), meta.to_string()).unwrap();
         if with_fixture {
-            let mut parity = read(&format!("tiny_{name}_parity.json"));
+            let mut parity = read(&format!("tiny_{src}_parity.json"));
             parity["model"] = json!(format!("{name}.onnx"));
             let v = parity["outputs"][5][2].as_f64().unwrap();
             parity["outputs"][5][2] = json!(v + perturb);
@@ -93,7 +109,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
 
 #[test]
 fn shipped_check_passes_on_a_complete_dir() {
-    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 2);
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 3);
 }
 
 #[test]

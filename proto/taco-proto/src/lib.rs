@@ -9,7 +9,7 @@
 use taco_core::error::finite;
 use taco_core::{
     BudgetRequest, FieldError, Gains, LOOKAHEAD_POINTS, Lookahead, Observation, SearchBudget,
-    VehicleQuery,
+    SearchMode, VehicleQuery,
 };
 use taco_sim::datagen::query_lookahead;
 use taco_sim::traj::PiecewisePolynomial;
@@ -210,6 +210,7 @@ pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
         obs,
         lookahead,
         weights,
+        current_gains,
     } = q;
     pb::VehicleQuery {
         vehicle_id: vehicle_id.clone(),
@@ -218,6 +219,7 @@ pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
             lookahead,
         ))),
         weights: weights.as_ref().map(weights_to_pb),
+        current_gains: current_gains.as_ref().map(gains_to_pb),
     }
 }
 
@@ -388,6 +390,7 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
         state,
         reference: r,
         weights,
+        current_gains,
     } = q;
     if vehicle_id.len() > MAX_VEHICLE_ID_BYTES {
         return Err(FieldError::new(
@@ -403,6 +406,9 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
         obs,
         lookahead,
         weights: weights_from_pb(weights, "weights")?,
+        current_gains: current_gains
+            .map(|g| gains_from_pb(Some(g), "current_gains"))
+            .transpose()?,
     })
 }
 
@@ -423,6 +429,7 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
             obs,
             lookahead: reference(l, t, &obs, "")?,
             weights: None,
+            current_gains: None,
         },
     ))
 }
@@ -434,6 +441,8 @@ pub fn budget_request_to_pb(b: &BudgetRequest) -> pb::SearchBudget {
         perturbations,
         iterations,
         perturbation_std,
+        mode,
+        confirm,
     } = *b;
     let count = |v: Option<usize>| v.map_or(0, |v| u32::try_from(v).unwrap_or(u32::MAX));
     pb::SearchBudget {
@@ -441,6 +450,29 @@ pub fn budget_request_to_pb(b: &BudgetRequest) -> pb::SearchBudget {
         perturbations: count(perturbations),
         iterations: count(iterations),
         perturbation_std: perturbation_std.unwrap_or(0.0),
+        mode: mode.map_or(pb::SearchMode::Unspecified, search_mode_to_pb) as i32,
+        confirm_candidates: count(confirm),
+    }
+}
+
+/// Domain mode → wire.
+pub fn search_mode_to_pb(m: SearchMode) -> pb::SearchMode {
+    match m {
+        SearchMode::Full => pb::SearchMode::Full,
+        SearchMode::Cascade => pb::SearchMode::Cascade,
+    }
+}
+
+/// Wire mode → domain (`None`: unspecified, the server's default).
+pub fn search_mode_from_pb(v: i32, field: &str) -> Result<Option<SearchMode>> {
+    match pb::SearchMode::try_from(v) {
+        Ok(pb::SearchMode::Unspecified) => Ok(None),
+        Ok(pb::SearchMode::Full) => Ok(Some(SearchMode::Full)),
+        Ok(pb::SearchMode::Cascade) => Ok(Some(SearchMode::Cascade)),
+        Err(_) => Err(FieldError::new(
+            field,
+            format!("unknown search mode {v} (1 = full, 2 = cascade)"),
+        )),
     }
 }
 
@@ -451,6 +483,8 @@ pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest> {
         perturbations,
         iterations,
         perturbation_std,
+        mode,
+        confirm_candidates,
     }) = b
     else {
         return Ok(BudgetRequest::default());
@@ -462,6 +496,8 @@ pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest> {
         perturbations: count(perturbations),
         iterations: count(iterations),
         perturbation_std: (perturbation_std != 0.0).then_some(perturbation_std),
+        mode: search_mode_from_pb(mode, "budget.mode")?,
+        confirm: count(confirm_candidates),
     })
 }
 
@@ -473,6 +509,8 @@ pub fn budget_to_pb(b: &SearchBudget) -> pb::SearchBudget {
         perturbations: sat(b.perturbations),
         iterations: sat(b.iterations),
         perturbation_std: b.perturbation_std,
+        mode: search_mode_to_pb(b.mode) as i32,
+        confirm_candidates: sat(b.confirm),
     }
 }
 
@@ -508,6 +546,7 @@ mod tests {
                     .collect(),
             })),
             weights: None,
+            current_gains: None,
         }
     }
 
@@ -597,6 +636,12 @@ mod tests {
         q.vehicle_id = "x".repeat(200);
         assert_eq!(field(q), "vehicle_id");
         let mut q = good_query();
+        q.current_gains = Some(pb::Gains {
+            k_r: f64::NAN,
+            ..gains_to_pb(&Gains::NOMINAL)
+        });
+        assert_eq!(field(q), "current_gains.k_r");
+        let mut q = good_query();
         q.reference = Some(pb::vehicle_query::Reference::Trajectory(
             pb::TrajectoryReference {
                 trajectory: Some(pb::PiecewisePolynomial {
@@ -630,6 +675,7 @@ mod tests {
             },
             lookahead: std::array::from_fn(|k| [0.05 * k as f64, 0.0, 0.1]),
             weights: Some([1.0, 1.0, 1.0, 0.1, 0.01, 0.0, 0.0, 1.0]),
+            current_gains: Some(Gains::NOMINAL),
         };
         assert_eq!(vehicle_query_from_pb(vehicle_query_to_pb(&q)).unwrap(), q);
     }
@@ -662,6 +708,7 @@ mod tests {
             perturbations: 0,
             iterations: 3,
             perturbation_std: 0.0,
+            ..Default::default()
         }))
         .unwrap();
         assert_eq!(
@@ -671,6 +718,8 @@ mod tests {
                 perturbations: None,
                 iterations: Some(3),
                 perturbation_std: None,
+                mode: None,
+                confirm: None,
             }
         );
         let d = SearchBudget::default();
@@ -682,6 +731,12 @@ mod tests {
         .unwrap_err();
         assert_eq!(err.field, "budget.perturbation_std");
         assert_eq!(err.msg, "must be finite, got NaN");
+        let err = budget_from_pb(Some(pb::SearchBudget {
+            mode: 7,
+            ..Default::default()
+        }))
+        .unwrap_err();
+        assert_eq!(err.field, "budget.mode");
     }
 
     #[test]
@@ -689,6 +744,11 @@ mod tests {
         for b in [
             BudgetRequest::default(),
             BudgetRequest::exactly(SearchBudget::default()),
+            BudgetRequest::exactly(SearchBudget::CASCADE),
+            BudgetRequest {
+                mode: Some(SearchMode::Cascade),
+                ..Default::default()
+            },
             BudgetRequest {
                 iterations: Some(1),
                 perturbation_std: Some(0.2),

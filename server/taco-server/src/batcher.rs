@@ -336,6 +336,7 @@ mod tests {
                 },
                 lookahead: [[0.0; 3]; 21],
                 weights: None,
+                current_gains: None,
             }],
             budget: BudgetRequest::default(),
             seed: Some(seed),

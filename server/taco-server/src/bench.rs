@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use taco_core::{BudgetRequest, Gains, Observation, SearchBudget, VehicleQuery};
+use taco_core::{BudgetRequest, Gains, Observation, SearchBudget, SearchMode, VehicleQuery};
 use taco_sim::datagen::query_lookahead;
 use taco_sim::traj::{MinSnap, Trajectory, WaypointSampler};
 use taco_tuner::adapt::{AdaptConfig, flat_attitude};
@@ -151,28 +151,70 @@ fn scenario(rng: &mut ChaCha8Rng) -> (taco_sim::traj::PiecewisePolynomial, f64, 
     }
 }
 
-fn queries(n: usize, seed: u64) -> Vec<VehicleQuery> {
+/// Queries whose vehicles fly the answer of the paper's search (Full, 1 280 rows) 0.5 s
+/// earlier on the same trajectory (the vehicle then on the reference, flat attitude): the
+/// `current_gains` a gain-scheduling vehicle sends.
+fn warm_queries(
+    engine: &mut Engine,
+    n: usize,
+    seed: u64,
+) -> Result<Vec<VehicleQuery>, ServerError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|i| {
             let (poly, t, obs) = scenario(&mut rng);
             let pos = obs.pos_world_m.unwrap_or_default();
-            VehicleQuery {
+            let tp = (t - 0.5).max(0.0);
+            let f = poly.eval(tp);
+            let (q, w) = flat_attitude(
+                f.acc_world_m_s2,
+                f.jerk_world_m_s3,
+                f.yaw_rad,
+                f.yaw_rate_rad_s,
+            );
+            let before = VehicleQuery {
+                vehicle_id: format!("q{i}-0.5s"),
+                obs: Observation {
+                    vel_world_m_s: f.vel_world_m_s,
+                    quat_xyzw: q,
+                    omega_body_rad_s: w,
+                    pos_world_m: Some(f.pos_world_m),
+                },
+                lookahead: query_lookahead(&poly, tp, f.pos_world_m),
+                weights: None,
+                current_gains: None,
+            };
+            let prev = engine.optimize(OptimizeRequest {
+                vehicles: vec![before],
+                budget: budget_request(&SearchBudget::default()),
+                seed: Some(1000 + i as u64),
+            })?;
+            Ok(VehicleQuery {
                 vehicle_id: format!("q{i}"),
                 obs,
                 lookahead: query_lookahead(&poly, t, pos),
                 weights: None,
-            }
+                current_gains: prev.choices.first().map(|c| c.gains),
+            })
         })
         .collect()
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BudgetPoint {
+    pub mode: SearchMode,
     pub uniform_samples: usize,
     pub perturbations: usize,
     pub iterations: usize,
+    pub confirm: usize,
+    /// Rows on the model F̂ per vehicle.
     pub rows_per_vehicle: usize,
+    /// Rows on the screening model per vehicle (cascade).
+    pub screen_rows_per_vehicle: usize,
+    /// Predictor MFLOPs per vehicle (both models).
+    pub mflops_per_vehicle: f64,
+    /// The default (Full, 1 280 rows) budget's MFLOPs per vehicle ÷ this point's.
+    pub flops_reduction: f64,
     pub latency: Percentiles,
     /// FLOP floor of one request at the single-stream GEMM rate, ms.
     pub flop_floor_ms: f64,
@@ -246,8 +288,11 @@ pub fn run(
         perturbations: 4096,
         iterations: 4,
         perturbation_std: 0.05,
+        mode: SearchMode::Full,
+        confirm: 0,
     };
-    let qs = queries(quality_queries, 7);
+    progress("warm-start queries (the paper's search 0.5 s earlier)");
+    let qs = warm_queries(engine, quality_queries, 7)?;
     let cost_of = |e: &mut Engine, b: &SearchBudget| -> Result<Vec<f64>, ServerError> {
         qs.iter()
             .enumerate()
@@ -263,11 +308,17 @@ pub fn run(
     };
     progress("reference budget");
     let j_ref = cost_of(engine, &reference)?;
-    let latency_qs = queries(requests.max(1), 11);
+    let latency_qs = warm_queries(engine, requests.max(1), 11)?;
+    let (flops_screen, flops_full) = engine.flops_per_row();
+    let mflops = |b: &SearchBudget| {
+        let (s, f) = b.rows_per_vehicle(true);
+        (s as f64 * flops_screen + f as f64 * flops_full) / 1e6
+    };
+    let paper_mflops = mflops(&SearchBudget::default());
     let point = |e: &mut Engine, b: &SearchBudget, progress: &mut dyn FnMut(&str)| {
         progress(&format!(
-            "budget N={} N_r={} iterations={}",
-            b.uniform_samples, b.perturbations, b.iterations
+            "budget {} N={} N_r={} iterations={} confirm={}",
+            b.mode, b.uniform_samples, b.perturbations, b.iterations, b.confirm
         ));
         let js = cost_of(e, b)?;
         // Warm-up, then one request at a time.
@@ -288,15 +339,20 @@ pub fn run(
             })?;
             lat.push(t.elapsed());
         }
-        let rows = b.uniform_samples + b.iterations * (b.uniform_samples + b.perturbations);
+        let (screen_rows, rows) = b.rows_per_vehicle(true);
         let n = js.len().max(1) as f64;
         Ok::<_, ServerError>(BudgetPoint {
+            mode: b.mode,
             uniform_samples: b.uniform_samples,
             perturbations: b.perturbations,
             iterations: b.iterations,
+            confirm: b.confirm,
             rows_per_vehicle: rows,
+            screen_rows_per_vehicle: screen_rows,
+            mflops_per_vehicle: mflops(b),
+            flops_reduction: paper_mflops / mflops(b),
             latency: percentiles(lat),
-            flop_floor_ms: rows as f64 * flops_row / floor_rate * 1e3,
+            flop_floor_ms: mflops(b) * 1e6 / floor_rate * 1e3,
             mean_regret: js.iter().zip(&j_ref).map(|(j, r)| j - r).sum::<f64>() / n,
             mean_relative_regret: js
                 .iter()
@@ -309,7 +365,12 @@ pub fn run(
     let default = engine.info().default_budget;
     let default_point = point(engine, &default, progress)?;
     let mut points = Vec::new();
+    let has_screen = engine.info().search_modes.len() > 1;
     for b in budgets {
+        if b.mode == SearchMode::Cascade && !has_screen {
+            progress("skipping cascade budgets: the model has no screening model");
+            continue;
+        }
         points.push(point(engine, b, progress)?);
     }
 
@@ -384,15 +445,20 @@ pub fn markdown(r: &BenchReport) -> String {
          FLOP floor = rows × MFLOP/row ÷ the faster of the ONNX Runtime rate and the sgemm rate with as many streams as ONNX threads (max 2).\n\n",
         r.mlp_mflops_per_row, r.gemm_gflops_1_stream, r.gemm_gflops_2_streams, r.ort_gflops
     );
-    s += "| N | N_r | iterations | rows/vehicle | p50 ms | p99 ms | FLOP floor ms | p50 / floor | mean regret | mean rel. regret |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|\n";
+    s += "| mode | N | N_r | iterations | confirm | rows/vehicle (screen + F̂) | MFLOP/vehicle | FLOPs ÷ | p50 ms | p99 ms | FLOP floor ms | p50 / floor | mean regret | mean rel. regret |\n";
+    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     let row = |p: &BudgetPoint, tag: &str| {
         format!(
-            "| {}{tag} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.4} | {:.2} % |\n",
+            "| {}{tag} | {} | {} | {} | {} | {} + {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {:.4} | {:.2} % |\n",
+            p.mode,
             p.uniform_samples,
             p.perturbations,
             p.iterations,
+            p.confirm,
+            p.screen_rows_per_vehicle,
             p.rows_per_vehicle,
+            p.mflops_per_vehicle,
+            p.flops_reduction,
             p.latency.p50_ms,
             p.latency.p99_ms,
             p.flop_floor_ms,
@@ -406,7 +472,7 @@ pub fn markdown(r: &BenchReport) -> String {
         s += &row(p, "");
     }
     s += &format!(
-        "\nregret: predicted cost above the reference budget N = N_r = {}, {} iterations, on the same queries\n",
+        "\nregret: predicted cost (on F̂) above the reference budget N = N_r = {}, {} iterations, on the same queries; every query's vehicle flies the paper search's answer of 0.5 s earlier (current_gains, the cascade's warm start)\n",
         r.reference_budget[0], r.reference_budget[2]
     );
     if r.adapt_total.samples > 0 {
@@ -449,8 +515,15 @@ mod tests {
 
     #[test]
     fn scenarios_are_deterministic() {
-        let a = queries(3, 1);
-        let b = queries(3, 1);
-        assert_eq!(a, b);
+        let draw = || {
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            (0..3)
+                .map(|_| {
+                    let (_, t, obs) = scenario(&mut rng);
+                    (t, obs)
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(draw(), draw());
     }
 }

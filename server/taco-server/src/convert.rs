@@ -9,13 +9,13 @@ use taco_core::error::finite;
 use taco_core::{FieldError, GAIN_NAMES};
 use taco_proto::{
     budget_from_pb, budget_to_pb, gains_from_pb, gains_to_pb, measures_to_pb, observation_from_pb,
-    pb, polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb, vehicle_query_from_pb,
-    weights_from_pb, weights_to_pb,
+    pb, polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb, search_mode_to_pb,
+    vehicle_query_from_pb, weights_from_pb, weights_to_pb,
 };
 use taco_tuner::adapt::AdaptConfig;
 use taco_tuner::api::{
     AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, Work,
+    PredictOutcome, PredictionRow, SearchModeInfo, Work,
 };
 
 /// Validates and converts an OptimizeGains request (the vehicle count is checked before any
@@ -64,12 +64,22 @@ fn ms(d: Duration) -> f64 {
 }
 
 pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
+    let Work {
+        compute,
+        forward_passes,
+        rows_evaluated,
+        screen_rows_evaluated,
+        predictor_mflops,
+        coalesced_requests,
+    } = *w;
     pb::Timing {
         queue_ms: ms(queue),
-        compute_ms: ms(w.compute),
-        forward_passes: u32::try_from(w.forward_passes).unwrap_or(u32::MAX),
-        rows_evaluated: w.rows_evaluated as u64,
-        coalesced_requests: u32::try_from(w.coalesced_requests).unwrap_or(u32::MAX),
+        compute_ms: ms(compute),
+        forward_passes: u32::try_from(forward_passes).unwrap_or(u32::MAX),
+        rows_evaluated: rows_evaluated as u64,
+        coalesced_requests: u32::try_from(coalesced_requests).unwrap_or(u32::MAX),
+        screen_rows_evaluated: screen_rows_evaluated as u64,
+        predictor_mflops,
     }
 }
 
@@ -256,6 +266,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         default_budget,
         limits,
         supports_adaptation,
+        search_modes,
     } = info;
     pb::ModelInfo {
         name: name.clone(),
@@ -281,6 +292,25 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         max_vehicles_per_request: u32::try_from(limits.max_vehicles).unwrap_or(u32::MAX),
         supports_adaptation: *supports_adaptation,
         max_trajectory_pieces: u32::try_from(limits.max_trajectory_pieces).unwrap_or(u32::MAX),
+        search_modes: search_modes.iter().map(search_mode_info_to_pb).collect(),
+    }
+}
+
+fn search_mode_info_to_pb(m: &SearchModeInfo) -> pb::SearchModeInfo {
+    let SearchModeInfo {
+        mode,
+        description,
+        default_budget,
+        mflops_per_vehicle,
+        screen_model,
+    } = m;
+    pb::SearchModeInfo {
+        mode: search_mode_to_pb(*mode) as i32,
+        name: mode.name().into(),
+        description: description.clone(),
+        default_budget: Some(budget_to_pb(default_budget)),
+        mflops_per_vehicle: *mflops_per_vehicle,
+        screen_model: screen_model.clone(),
     }
 }
 
@@ -305,6 +335,7 @@ mod tests {
                 relative_position_m: vec![pb::Vec3::default(); 21],
             })),
             weights: None,
+            current_gains: None,
         };
         let mut bad = good.clone();
         bad.state.as_mut().unwrap().attitude = Some(pb::Quaternion {

@@ -5,8 +5,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use taco_core::{
-    FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES, SearchBudget,
-    VehicleQuery,
+    BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES,
+    SearchBudget, SearchMode, VehicleQuery,
 };
 use taco_model::{ModelError, Predictor, PredictorConfig};
 use taco_sim::datagen::query_lookahead;
@@ -15,7 +15,7 @@ use taco_tuner::{BatchPredictor, Query, RngStream, SearchError};
 
 pub use taco_tuner::api::{
     AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, Work,
+    PredictOutcome, PredictionRow, SearchModeInfo, Work,
 };
 
 use crate::error::ServerError;
@@ -25,7 +25,10 @@ use crate::predictor::{GradModel, ModelPredictor};
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EngineConfig {
     pub limits: Limits,
-    pub default_budget: SearchBudget,
+    /// The server's default budget: the fields set here on top of the default mode's
+    /// [`SearchMode::default_budget`]; the default mode is `mode` when set, else Full (the
+    /// cascade does not yet match its quality on Table II; docs/results.md, issue 14).
+    pub default_budget: BudgetRequest,
 }
 
 /// A validated OptimizeGains request: its search queries and resolved budget.
@@ -34,8 +37,11 @@ pub struct PreparedOptimize {
     ids: Vec<String>,
     queries: Vec<Query>,
     cfg: SearchBudget,
-    /// Candidate rows per refinement round (vehicles × (N + N_r)).
+    /// Candidate rows per refinement round (vehicles × (N + N_r), plus the anchors and the
+    /// warm-start perturbations in a cascade's first round).
     round_rows: usize,
+    /// Rows of the whole search on (F̂_s, F̂).
+    rows: (usize, usize),
 }
 
 impl PreparedOptimize {
@@ -47,9 +53,14 @@ impl PreparedOptimize {
         self.round_rows
     }
 
-    /// Predictor rows of the whole search (all rounds).
+    /// Predictor rows of the whole search (all rounds, both predictors).
     pub fn total_rows(&self) -> usize {
-        self.ids.len() * self.cfg.candidates_per_vehicle()
+        self.rows.0 + self.rows.1
+    }
+
+    /// The resolved budget.
+    pub fn budget(&self) -> &SearchBudget {
+        &self.cfg
     }
 }
 
@@ -57,11 +68,16 @@ impl PreparedOptimize {
 #[derive(Debug)]
 pub struct Engine {
     predictor: ModelPredictor,
+    /// The screening model of cascade searches (when the model's metadata names one).
+    screen: Option<ModelPredictor>,
+    /// FLOPs per row of (F̂_s, F̂); 0 where the metadata does not record the widths.
+    flops_per_row: (f64, f64),
     /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
     gradient: Option<GradModel>,
     kind: ModelKind,
     bounds: GainBounds,
     default_weights: [f64; NUM_MEASURES],
+    default_budget: SearchBudget,
     config: EngineConfig,
     info: ModelInfo,
 }
@@ -93,13 +109,35 @@ fn check_gain_bounds(
     Ok(())
 }
 
+/// A screening model must take the same inputs, give the same outputs and share the bounds.
+fn check_screen(full: &Predictor, screen: &Predictor) -> Result<(), ServerError> {
+    let (f, s) = (full.metadata(), screen.metadata());
+    let bad = |what: &str| {
+        Err(ServerError::Internal(format!(
+            "screening model {}: its {what} differs from the model's",
+            screen.json_path().display()
+        )))
+    };
+    if s.input_layout != f.input_layout {
+        return bad("input_layout");
+    }
+    if s.output_names != f.output_names {
+        return bad("output_names");
+    }
+    if s.gain_bounds != f.gain_bounds {
+        return bad("gain_bounds");
+    }
+    Ok(())
+}
+
 fn search_error(e: SearchError<ModelError>) -> ServerError {
     match e {
         SearchError::InvalidArgument(FieldError { field, msg }) => match field.as_str() {
             "budget" => ServerError::invalid(field, msg),
-            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" => {
+            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" | "mode" => {
                 ServerError::invalid(format!("budget.{field}"), msg)
             }
+            "confirm" => ServerError::invalid("budget.confirm_candidates", msg),
             f if f.starts_with("vehicles[") => ServerError::invalid(field, msg),
             _ => ServerError::Internal(format!("search: `{field}`: {msg}")),
         },
@@ -131,6 +169,29 @@ impl Engine {
         } else {
             None
         };
+        let screen = match predictor
+            .metadata()
+            .screen_model_path(predictor.json_path())
+        {
+            Some(path) => {
+                let s = Predictor::load_with(&path, predictor.config().clone())?;
+                check_screen(&predictor, &s)?;
+                Some(s)
+            }
+            None => None,
+        };
+        let flops = |p: &Predictor| p.metadata().flops_per_row().unwrap_or(0.0);
+        let flops_per_row = (screen.as_ref().map_or(0.0, flops), flops(&predictor));
+        let screen_name = screen.as_ref().map(|s| {
+            format!(
+                "{} ({})",
+                s.json_path()
+                    .file_name()
+                    .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+                model_version(s.metadata())
+            )
+        });
+        let screen = screen.map(ModelPredictor::new);
         let predictor = ModelPredictor::new(predictor);
         let kind = predictor.context_kind();
         if predictor.input_dim() != NUM_GAINS + kind.len() {
@@ -140,19 +201,56 @@ impl Engine {
                 kind.len()
             )));
         }
-        config
-            .default_budget
-            .validate()
-            .map_err(|FieldError { field, msg }| {
-                if field == "budget" {
-                    ServerError::invalid("config.default_budget", msg)
-                } else {
-                    ServerError::invalid(format!("config.default_budget.{field}"), msg)
-                }
-            })?;
+        let mode = config.default_budget.mode.unwrap_or(SearchMode::Full);
+        let default_budget = config.default_budget.resolve(&mode.default_budget());
+        let config_error = |FieldError { field, msg }| {
+            if field == "budget" {
+                ServerError::invalid("config.default_budget", msg)
+            } else {
+                ServerError::invalid(format!("config.default_budget.{field}"), msg)
+            }
+        };
+        default_budget.validate().map_err(config_error)?;
+        if mode == SearchMode::Cascade && screen.is_none() {
+            return Err(config_error(FieldError::new(
+                "mode",
+                "cascade needs a screening model (screen_model in the model metadata)",
+            )));
+        }
         let bounds = predictor.gain_bounds();
         let default_weights = predictor.default_weights();
         let meta = predictor.metadata();
+        let mflops = |b: &SearchBudget| {
+            let (s, f) = b.rows_per_vehicle(true);
+            (s as f64 * flops_per_row.0 + f as f64 * flops_per_row.1) / 1e6
+        };
+        let budget_of = |m: SearchMode| {
+            if m == mode {
+                default_budget
+            } else {
+                m.default_budget()
+            }
+        };
+        let mut search_modes = vec![SearchModeInfo {
+            mode: SearchMode::Full,
+            description: "every candidate on the predictor F̂ (the paper's random search, §IV-B)"
+                .into(),
+            default_budget: budget_of(SearchMode::Full),
+            mflops_per_vehicle: mflops(&budget_of(SearchMode::Full)),
+            screen_model: String::new(),
+        }];
+        if let Some(name) = screen_name {
+            search_modes.push(SearchModeInfo {
+                mode: SearchMode::Cascade,
+                description: "candidates ranked on a screening model distilled from F̂; the \
+                              confirm_candidates best, the current gains and the nominal gains \
+                              re-evaluated on F̂, which picks; warm start around current_gains"
+                    .into(),
+                default_budget: budget_of(SearchMode::Cascade),
+                mflops_per_vehicle: mflops(&budget_of(SearchMode::Cascade)),
+                screen_model: name,
+            });
+        }
         let info = ModelInfo {
             name: meta.name.clone(),
             version: model_version(meta),
@@ -165,16 +263,20 @@ impl Engine {
             dt_s: meta.dt_s,
             lookahead_points: meta.lookahead_points,
             lookahead_dt_s: meta.lookahead_dt_s,
-            default_budget: config.default_budget,
+            default_budget,
             limits: config.limits,
             supports_adaptation: gradient.is_some(),
+            search_modes,
         };
         Ok(Self {
             predictor,
+            screen,
+            flops_per_row,
             gradient,
             kind,
             bounds,
             default_weights,
+            default_budget,
             config,
             info,
         })
@@ -182,6 +284,11 @@ impl Engine {
 
     pub fn info(&self) -> &ModelInfo {
         &self.info
+    }
+
+    /// FLOPs per row of (the screening model, the model); 0 where unrecorded.
+    pub fn flops_per_row(&self) -> (f64, f64) {
+        self.flops_per_row
     }
 
     pub fn limits(&self) -> &Limits {
@@ -206,13 +313,25 @@ impl Engine {
         } = req;
         let limits = self.config.limits;
         limits.check_vehicles(vehicles.len())?;
-        let cfg = budget.resolve(&self.config.default_budget);
+        let cfg = budget.resolve(&self.default_budget);
         cfg.validate()
             .map_err(|e| search_error(SearchError::InvalidArgument(e)))?;
-        let per_round = if cfg.iterations == 0 {
-            cfg.uniform_samples
-        } else {
-            cfg.uniform_samples + cfg.perturbations
+        if cfg.mode == SearchMode::Cascade && self.screen.is_none() {
+            return Err(ServerError::invalid(
+                "budget.mode",
+                format!(
+                    "the model `{}` has no screening model for the cascade mode (screen_model \
+                     in its metadata); use SEARCH_MODE_FULL",
+                    self.info.name
+                ),
+            ));
+        }
+        // The largest round: the first one of a cascade (anchors + warm start + N) or a
+        // refinement round (N + N_r).
+        let per_round = match (cfg.mode, cfg.iterations) {
+            (SearchMode::Cascade, _) => 2 + cfg.perturbations + cfg.uniform_samples,
+            (SearchMode::Full, 0) => cfg.uniform_samples,
+            (SearchMode::Full, _) => cfg.uniform_samples + cfg.perturbations,
         };
         match vehicles.len().checked_mul(per_round) {
             Some(r) if r <= limits.max_round_rows => {}
@@ -230,14 +349,22 @@ impl Engine {
         }
         let seed = seed.unwrap_or(0);
         let round_rows = vehicles.len() * per_round;
+        let mut rows = (0, 0);
         let queries = vehicles
             .iter()
             .enumerate()
             .map(|(i, v)| {
+                let current = v.current_gains.map(|g| g.to_array());
+                if let Some(g) = &current {
+                    check_gain_bounds(&self.bounds, g, &format!("vehicles[{i}].current_gains"))?;
+                }
+                let (s, f) = cfg.rows_per_vehicle(current.is_some());
+                rows = (rows.0 + s, rows.1 + f);
                 Ok(Query {
                     context: self.context(v),
                     weights: v.weights.unwrap_or(self.default_weights),
                     rng: RngStream::new(seed, i as u64),
+                    current,
                 })
             })
             .collect::<Result<Vec<_>, ServerError>>()?;
@@ -246,7 +373,42 @@ impl Engine {
             queries,
             cfg,
             round_rows,
+            rows,
         })
+    }
+
+    /// The search of `cfg`'s mode over `queries`.
+    fn run_search(
+        &mut self,
+        queries: &[Query],
+        cfg: &SearchBudget,
+    ) -> Result<(Vec<taco_tuner::Choice>, taco_tuner::SearchStats), SearchError<ModelError>> {
+        match (cfg.mode, self.screen.as_mut()) {
+            (SearchMode::Full, _) => {
+                taco_tuner::search(&mut self.predictor, &self.bounds, queries, cfg)
+            }
+            (SearchMode::Cascade, Some(screen)) => {
+                taco_tuner::cascade_search(screen, &mut self.predictor, &self.bounds, queries, cfg)
+            }
+            (SearchMode::Cascade, None) => Err(SearchError::InvalidArgument(FieldError::new(
+                "mode",
+                "the model has no screening model",
+            ))),
+        }
+    }
+
+    /// The work counters of rows (F̂_s, F̂).
+    fn work(&self, compute: Duration, passes: usize, rows: (usize, usize), shared: usize) -> Work {
+        Work {
+            compute,
+            forward_passes: passes,
+            rows_evaluated: rows.1,
+            screen_rows_evaluated: rows.0,
+            predictor_mflops: (rows.0 as f64 * self.flops_per_row.0
+                + rows.1 as f64 * self.flops_per_row.1)
+                / 1e6,
+            coalesced_requests: shared,
+        }
     }
 
     /// Chooses gains for every vehicle by batched random search.
@@ -287,7 +449,7 @@ impl Engine {
                 .iter()
                 .flat_map(|&i| reqs[i].queries.iter().cloned())
                 .collect();
-            match taco_tuner::search(&mut self.predictor, &self.bounds, &queries, &cfg) {
+            match self.run_search(&queries, &cfg) {
                 Ok((choices, stats)) if choices.len() == queries.len() => {
                     let compute = start.elapsed();
                     let mut choices = choices.into_iter();
@@ -305,12 +467,7 @@ impl Engine {
                             })
                             .collect();
                         out[i] = Some(Ok(OptimizeOutcome {
-                            work: Work {
-                                compute,
-                                forward_passes: stats.forward_passes,
-                                rows_evaluated: mine.len() * cfg.candidates_per_vehicle(),
-                                coalesced_requests: members.len(),
-                            },
+                            work: self.work(compute, stats.forward_passes, r.rows, members.len()),
                             choices: mine,
                         }));
                     }
@@ -342,9 +499,7 @@ impl Engine {
 
     fn search_alone(&mut self, r: &PreparedOptimize) -> Result<OptimizeOutcome, ServerError> {
         let start = Instant::now();
-        let (choices, stats) =
-            taco_tuner::search(&mut self.predictor, &self.bounds, &r.queries, &r.cfg)
-                .map_err(search_error)?;
+        let (choices, stats) = self.run_search(&r.queries, &r.cfg).map_err(search_error)?;
         if choices.len() != r.ids.len() {
             return Err(ServerError::Internal(format!(
                 "search returned {} choices for {} vehicles",
@@ -364,12 +519,12 @@ impl Engine {
                     cost: c.cost,
                 })
                 .collect(),
-            work: Work {
-                compute: start.elapsed(),
-                forward_passes: stats.forward_passes,
-                rows_evaluated: stats.rows_evaluated,
-                coalesced_requests: 1,
-            },
+            work: self.work(
+                start.elapsed(),
+                stats.forward_passes,
+                (stats.screen_rows_evaluated, stats.rows_evaluated),
+                1,
+            ),
         })
     }
 
@@ -431,6 +586,7 @@ impl Engine {
             obs,
             lookahead: query_lookahead(&adapted.trajectory, start_time_s, pos),
             weights: Some(weights),
+            current_gains: Some(gains),
         };
         let (choice, mut work) = if optimize_gains {
             let out = self.optimize(OptimizeRequest {
@@ -457,6 +613,9 @@ impl Engine {
         };
         work.forward_passes += steps;
         work.rows_evaluated += steps * adapted.evaluation_points;
+        // The gradient graph costs about three forward passes per row (forward + backward).
+        work.predictor_mflops +=
+            3.0 * (steps * adapted.evaluation_points) as f64 * self.flops_per_row.1 / 1e6;
         work.compute = start.elapsed();
         work.coalesced_requests = 1;
         Ok(AdaptOutcome {
@@ -508,12 +667,12 @@ impl Engine {
         }
         Ok(PredictOutcome {
             measures,
-            work: Work {
-                compute: start.elapsed(),
-                forward_passes: self.predictor.passes_for(rows.len()),
-                rows_evaluated: rows.len(),
-                coalesced_requests: 1,
-            },
+            work: self.work(
+                start.elapsed(),
+                self.predictor.passes_for(rows.len()),
+                (0, rows.len()),
+                1,
+            ),
         })
     }
 }
@@ -544,12 +703,13 @@ mod tests {
 
     fn small() -> EngineConfig {
         EngineConfig {
-            default_budget: SearchBudget {
+            default_budget: BudgetRequest::exactly(SearchBudget {
                 uniform_samples: 32,
                 perturbations: 16,
                 iterations: 2,
                 perturbation_std: 0.05,
-            },
+                ..SearchBudget::default()
+            }),
             ..EngineConfig::default()
         }
     }
@@ -565,6 +725,7 @@ mod tests {
             },
             lookahead: std::array::from_fn(|k| [offset + 0.05 * k as f64, 0.0, 0.0]),
             weights: None,
+            current_gains: None,
         }
     }
 
@@ -620,6 +781,111 @@ mod tests {
     }
 
     #[test]
+    fn a_model_with_a_screen_serves_both_modes() {
+        let e = engine("tiny_cascade.json", EngineConfig::default());
+        assert_eq!(e.info().default_budget, SearchBudget::default());
+        let mut e = engine(
+            "tiny_cascade.json",
+            EngineConfig {
+                default_budget: BudgetRequest {
+                    mode: Some(SearchMode::Cascade),
+                    ..BudgetRequest::default()
+                },
+                ..EngineConfig::default()
+            },
+        );
+        let info = e.info().clone();
+        assert_eq!(info.default_budget, SearchBudget::CASCADE);
+        let modes: Vec<_> = info.search_modes.iter().map(|m| m.mode).collect();
+        assert_eq!(modes, [SearchMode::Full, SearchMode::Cascade]);
+        assert!(
+            info.search_modes[1]
+                .screen_model
+                .starts_with("tiny_full.json")
+        );
+        let mut warm = query("warm", 0.2);
+        warm.current_gains = Some(Gains::from_array([
+            9.0, 9.0, 12.0, 5.0, 5.0, 8.0, 450.0, 40.0,
+        ]));
+        let out = e
+            .optimize(request(vec![query("cold", 0.0), warm.clone()], Some(3)))
+            .unwrap();
+        let (s0, f0) = SearchBudget::CASCADE.rows_per_vehicle(false);
+        let (s1, f1) = SearchBudget::CASCADE.rows_per_vehicle(true);
+        assert_eq!(out.work.screen_rows_evaluated, s0 + s1);
+        assert_eq!(out.work.rows_evaluated, f0 + f1);
+        // Never predicted worse than the current or the nominal gains (both re-evaluated).
+        for anchor in [warm.current_gains.unwrap(), Gains::NOMINAL] {
+            let p = e
+                .predict(vec![PredictionRow {
+                    gains: anchor,
+                    query: warm.clone(),
+                }])
+                .unwrap();
+            let j = cost(&info.default_weights, &p.measures[0]);
+            assert!(out.choices[1].cost <= j + 1e-6 * j.abs().max(1.0));
+        }
+        // The same request in Full mode: the paper's search, its own default budget.
+        let full = e
+            .optimize(OptimizeRequest {
+                budget: BudgetRequest {
+                    mode: Some(SearchMode::Full),
+                    ..BudgetRequest::default()
+                },
+                ..request(vec![query("cold", 0.0), warm.clone()], Some(3))
+            })
+            .unwrap();
+        assert_eq!(full.work.screen_rows_evaluated, 0);
+        assert_eq!(full.work.rows_evaluated, 2 * 1280);
+        let tiny_flops = e.flops_per_row().1;
+        assert!(
+            (full.work.predictor_mflops - 2560.0 * tiny_flops / 1e6).abs() < 1e-9,
+            "{}",
+            full.work.predictor_mflops
+        );
+        // Current gains outside the bounds name the field.
+        let mut bad = query("bad", 0.0);
+        bad.current_gains = Some(Gains::from_array([
+            9.0, 9.0, 12.0, 5.0, 5.0, 8.0, 1e4, 40.0,
+        ]));
+        assert_eq!(
+            invalid_field(e.optimize(request(vec![query("ok", 0.0), bad], None))),
+            "vehicles[1].current_gains.k_r"
+        );
+    }
+
+    #[test]
+    fn cascade_needs_a_screening_model() {
+        let mut e = engine("tiny_full.json", EngineConfig::default());
+        assert_eq!(e.info().default_budget, SearchBudget::default());
+        assert_eq!(e.info().search_modes.len(), 1);
+        let r = OptimizeRequest {
+            budget: BudgetRequest {
+                mode: Some(SearchMode::Cascade),
+                ..BudgetRequest::default()
+            },
+            ..request(vec![query("a", 0.0)], None)
+        };
+        assert_eq!(invalid_field(e.optimize(r)), "budget.mode");
+        let p = Predictor::load(fixture("tiny_full.json")).unwrap();
+        let err = Engine::new(
+            p,
+            EngineConfig {
+                default_budget: BudgetRequest {
+                    mode: Some(SearchMode::Cascade),
+                    ..BudgetRequest::default()
+                },
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap_err();
+        assert_eq!(
+            invalid_field(Err::<(), _>(err)),
+            "config.default_budget.mode"
+        );
+    }
+
+    #[test]
     fn budget_overrides_and_seed_default() {
         let mut e = engine("tiny_full.json", small());
         let out = e
@@ -630,6 +896,7 @@ mod tests {
                     perturbations: Some(4),
                     iterations: Some(1),
                     perturbation_std: None,
+                    ..BudgetRequest::default()
                 },
                 seed: None,
             })
@@ -815,9 +1082,9 @@ mod tests {
         let err = Engine::new(
             p,
             EngineConfig {
-                default_budget: SearchBudget {
-                    uniform_samples: 0,
-                    ..SearchBudget::default()
+                default_budget: BudgetRequest {
+                    uniform_samples: Some(0),
+                    ..BudgetRequest::default()
                 },
                 ..EngineConfig::default()
             },

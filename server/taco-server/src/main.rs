@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
+use taco_core::{BudgetRequest, SearchMode};
 use taco_server::{Engine, EngineConfig, Limits, SearchBudget, ServeConfig};
 use tracing_subscriber::EnvFilter;
 
@@ -41,18 +42,28 @@ struct Args {
     /// ONNX Runtime intra-op threads; 0 = one per available CPU.
     #[arg(long, env = "TACO_THREADS", default_value_t = 0)]
     threads: usize,
-    /// Default N: uniform samples per round (requests' zero budget fields take the defaults).
-    #[arg(long, default_value_t = SearchBudget::default().uniform_samples)]
-    uniform_samples: usize,
-    /// Default N_r: Gaussian perturbations of the best candidate per iteration.
-    #[arg(long, default_value_t = SearchBudget::default().perturbations)]
-    perturbations: usize,
-    /// Default refinement iterations.
-    #[arg(long, default_value_t = SearchBudget::default().iterations)]
-    iterations: usize,
-    /// Default perturbation std, as a fraction of each gain's bound width, (0, 1].
-    #[arg(long, default_value_t = SearchBudget::default().perturbation_std)]
-    perturbation_std: f64,
+    /// Default search mode: `full` (every candidate on the model, the paper's search) or
+    /// `cascade` (screened on the model's distilled screening model `screen_model`, the best
+    /// re-evaluated on the model; about 39× fewer FLOPs per decision, for large fleets).
+    #[arg(long, env = "TACO_SEARCH_MODE", default_value = "full", value_parser = parse_mode)]
+    mode: ModeArg,
+    /// Default N: uniform samples per round (requests' zero budget fields take the defaults;
+    /// unset: the default mode's, full 256, cascade 96).
+    #[arg(long)]
+    uniform_samples: Option<usize>,
+    /// Default N_r: Gaussian perturbations of the best candidate per iteration (full 256,
+    /// cascade 64).
+    #[arg(long)]
+    perturbations: Option<usize>,
+    /// Default refinement iterations (full 2, cascade 1).
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Default perturbation std, as a fraction of each gain's bound width, (0, 1] (0.05).
+    #[arg(long)]
+    perturbation_std: Option<f64>,
+    /// Default screened candidates re-evaluated on the model (cascade only; 8).
+    #[arg(long)]
+    confirm: Option<usize>,
     /// Requests queued or running at once; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACO_MAX_PENDING", default_value_t = ServeConfig::default().max_pending)]
     max_pending: usize,
@@ -98,10 +109,13 @@ enum Command {
         /// Queries for the regret of each budget.
         #[arg(long, default_value_t = 100)]
         quality_queries: usize,
-        /// Budgets to compare besides the default, `N,N_r,iterations` separated by `;`.
+        /// Budgets to compare besides the default, separated by `;`: `N,N_r,iterations` (full
+        /// mode) or `c:N,N_r,iterations,confirm` (cascade; needs the model's screening model).
         #[arg(
             long,
-            default_value = "64,64,1;128,128,1;128,128,2;256,256,1;256,256,3;512,512,2;1024,1024,2"
+            default_value = "64,64,1;128,128,1;128,128,2;256,256,1;256,256,3;512,512,2;1024,1024,2;\
+                             c:32,32,1,4;c:64,32,1,4;c:64,64,1,8;c:96,64,1,8;c:128,128,1,8;\
+                             c:256,256,2,16;c:512,512,2,32"
         )]
         budgets: String,
         /// Also write the report as JSON.
@@ -126,24 +140,43 @@ enum Command {
     },
 }
 
+/// `--mode`.
+#[derive(Debug, Clone, Copy)]
+struct ModeArg(Option<SearchMode>);
+
+fn parse_mode(s: &str) -> Result<ModeArg, String> {
+    SearchMode::from_name(s)
+        .map(|m| ModeArg(Some(m)))
+        .ok_or_else(|| format!("`{s}`: expected full or cascade"))
+}
+
 fn parse_budgets(s: &str) -> Result<Vec<SearchBudget>, String> {
     s.split(';')
         .filter(|p| !p.trim().is_empty())
         .map(|p| {
-            let v: Vec<usize> = p
+            let (mode, nums) = match p.trim().strip_prefix("c:") {
+                Some(rest) => (SearchMode::Cascade, rest),
+                None => (SearchMode::Full, p),
+            };
+            let v: Vec<usize> = nums
                 .split(',')
                 .map(|x| x.trim().parse::<usize>())
                 .collect::<Result<_, _>>()
                 .map_err(|e| format!("--budgets `{p}`: {e}"))?;
-            match v[..] {
-                [n, nr, it] if n > 0 => Ok(SearchBudget {
-                    uniform_samples: n,
-                    perturbations: nr,
-                    iterations: it,
-                    perturbation_std: SearchBudget::default().perturbation_std,
-                }),
+            let b = |n, nr, it, confirm| SearchBudget {
+                uniform_samples: n,
+                perturbations: nr,
+                iterations: it,
+                perturbation_std: SearchBudget::default().perturbation_std,
+                mode,
+                confirm,
+            };
+            match (mode, &v[..]) {
+                (SearchMode::Full, &[n, nr, it]) if n > 0 => Ok(b(n, nr, it, 0)),
+                (SearchMode::Cascade, &[n, nr, it, c]) if n > 0 && c > 0 => Ok(b(n, nr, it, c)),
                 _ => Err(format!(
-                    "--budgets `{p}`: expected N,N_r,iterations with N >= 1"
+                    "--budgets `{p}`: expected N,N_r,iterations or c:N,N_r,iterations,confirm \
+                     with N >= 1 and confirm >= 1"
                 )),
             }
         })
@@ -319,11 +352,13 @@ fn main() -> ExitCode {
             max_round_rows: args.max_round_rows,
             max_trajectory_pieces: args.max_trajectory_pieces,
         },
-        default_budget: SearchBudget {
+        default_budget: BudgetRequest {
             uniform_samples: args.uniform_samples,
             perturbations: args.perturbations,
             iterations: args.iterations,
             perturbation_std: args.perturbation_std,
+            mode: args.mode.0,
+            confirm: args.confirm,
         },
     };
     let threads = if args.threads == 0 {

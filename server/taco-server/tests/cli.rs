@@ -24,6 +24,9 @@ fn help_lists_the_flags() {
         "--perturbations",
         "--iterations",
         "--perturbation-std",
+        "--mode",
+        "--confirm",
+        "TACO_SEARCH_MODE",
         "TACO_MODEL",
         "TACO_LISTEN",
         "models/full.json",
@@ -74,4 +77,26 @@ fn bad_default_budget_fails_clearly() {
         err.contains("config.default_budget.perturbation_std") || err.contains("ORT_DYLIB_PATH"),
         "{err}"
     );
+}
+
+#[test]
+fn cascade_without_a_screening_model_fails_clearly() {
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/taco-model/tests/fixtures/tiny_full.json"
+    );
+    let out = bin()
+        .args(["--model", fixture, "--mode", "cascade"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("config.default_budget.mode") || err.contains("ORT_DYLIB_PATH"),
+        "{err}"
+    );
+    let out = bin().args(["--mode", "fastest"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("expected full or cascade"), "{err}");
 }

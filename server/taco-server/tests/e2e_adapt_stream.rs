@@ -332,6 +332,8 @@ async fn overload_sheds_with_resource_exhausted() {
         perturbations: 4096,
         iterations: 6,
         perturbation_std: 0.05,
+        mode: pb::SearchMode::Full as i32,
+        confirm_candidates: 0,
     };
     let handles: Vec<_> = (0..24)
         .map(|i| {

@@ -80,6 +80,8 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
             perturbations: 4096,
             iterations: 7,
             perturbation_std: 0.05,
+            mode: pb::SearchMode::Full as i32,
+            confirm_candidates: 0,
         }),
         seed: None,
     };

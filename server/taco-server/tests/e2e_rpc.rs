@@ -207,3 +207,131 @@ async fn notraj_model() {
         .into_inner();
     assert_eq!(p.measures.len(), 1);
 }
+
+/// A model with a screening model: GetModelInfo describes both modes, the default stays Full
+/// unless `--mode cascade`, old requests (no mode, no current gains) are answered, and the
+/// timing reports the rows of both models.
+#[tokio::test]
+async fn cascade_mode_over_the_wire() {
+    {
+        let server = start("tiny_cascade.json", &[]);
+        let mut c = server.client().await;
+        let info = c
+            .get_model_info(pb::GetModelInfoRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            info.default_budget.unwrap().mode,
+            pb::SearchMode::Full as i32
+        );
+        assert_eq!(info.search_modes.len(), 2);
+    }
+    let server = start("tiny_cascade.json", &["--mode", "cascade"]);
+    let mut c = server.client().await;
+    let info = c
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let b = info.default_budget.unwrap();
+    assert_eq!(b.mode, pb::SearchMode::Cascade as i32);
+    assert_eq!((b.uniform_samples, b.confirm_candidates), (96, 8));
+    let names: Vec<_> = info.search_modes.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names, ["full", "cascade"]);
+    let cascade = &info.search_modes[1];
+    assert!(cascade.mflops_per_vehicle > 0.0 && !cascade.description.is_empty());
+    assert!(info.search_modes[0].mflops_per_vehicle > cascade.mflops_per_vehicle);
+
+    // An old client: no budget, no current gains.
+    let old = c
+        .optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![query("old", 0.1)],
+            budget: None,
+            seed: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let t = old.timing.unwrap();
+    assert_eq!(
+        (t.screen_rows_evaluated, t.rows_evaluated),
+        (256 + 1, 8 + 1)
+    );
+    assert!(t.predictor_mflops > 0.0);
+
+    // A warm vehicle, and the same in Full mode.
+    let mut warm = query("warm", 0.1);
+    warm.current_gains = old.choices[0].gains;
+    let w = c
+        .optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![warm.clone()],
+            budget: None,
+            seed: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let t = w.timing.unwrap();
+    assert_eq!(
+        (t.screen_rows_evaluated, t.rows_evaluated),
+        (256 + 2 + 64, 8 + 2)
+    );
+    let full = c
+        .optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![warm.clone()],
+            budget: Some(pb::SearchBudget {
+                mode: pb::SearchMode::Full as i32,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let t = full.timing.unwrap();
+    assert_eq!((t.screen_rows_evaluated, t.rows_evaluated), (0, 1280));
+
+    // Bad inputs name their fields.
+    let refused = |r: Result<tonic::Response<pb::OptimizeGainsResponse>, tonic::Status>| {
+        let s = r.unwrap_err();
+        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+        s.message().to_string()
+    };
+    let mut bad = warm.clone();
+    bad.current_gains.as_mut().unwrap().k_r = 1e5;
+    let msg = refused(
+        c.optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![bad],
+            budget: None,
+            seed: None,
+        })
+        .await,
+    );
+    assert!(msg.starts_with("vehicles[0].current_gains.k_r"), "{msg}");
+    let msg = refused(
+        c.optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![warm.clone()],
+            budget: Some(pb::SearchBudget {
+                mode: 9,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await,
+    );
+    assert!(msg.starts_with("budget.mode"), "{msg}");
+    let msg = refused(
+        c.optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![warm],
+            budget: Some(pb::SearchBudget {
+                mode: pb::SearchMode::Cascade as i32,
+                confirm_candidates: 5000,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await,
+    );
+    assert!(msg.starts_with("budget.confirm_candidates"), "{msg}");
+}

@@ -34,6 +34,7 @@ fn query(id: &str) -> pb::VehicleQuery {
         obs: observation(),
         lookahead: std::array::from_fn(|k| [0.02 * k as f64, 0.0, 0.0]),
         weights: None,
+        current_gains: None,
     })
 }
 
@@ -56,6 +57,8 @@ fn budget() -> pb::SearchBudget {
         perturbations: Some(32),
         iterations: Some(2),
         perturbation_std: Some(0.05),
+        mode: Some(taco_core::SearchMode::Cascade),
+        confirm: Some(4),
     })
 }
 

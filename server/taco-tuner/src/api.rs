@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use taco_core::{
     BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
-    VehicleQuery,
+    SearchMode, VehicleQuery,
 };
 use taco_sim::traj::PiecewisePolynomial;
 
@@ -104,8 +104,13 @@ pub struct GainChoice {
 pub struct Work {
     pub compute: Duration,
     pub forward_passes: usize,
-    /// Rows evaluated for this request's vehicles.
+    /// Rows of F̂ evaluated for this request's vehicles.
     pub rows_evaluated: usize,
+    /// Rows of the screening predictor F̂_s (cascade searches).
+    pub screen_rows_evaluated: usize,
+    /// FLOPs of those rows on both predictors, in millions (0 when the model metadata does not
+    /// record its layer widths).
+    pub predictor_mflops: f64,
     /// Requests that shared the forward passes (1: ran alone).
     pub coalesced_requests: usize,
 }
@@ -173,4 +178,20 @@ pub struct ModelInfo {
     pub default_budget: SearchBudget,
     pub limits: Limits,
     pub supports_adaptation: bool,
+    /// Every mode the server answers.
+    pub search_modes: Vec<SearchModeInfo>,
+}
+
+/// One search mode as GetModelInfo describes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SearchModeInfo {
+    pub mode: SearchMode,
+    pub description: String,
+    /// What a request naming only this mode gets.
+    pub default_budget: SearchBudget,
+    /// Predictor MFLOPs per vehicle at that budget (cascade: a vehicle that sends its current
+    /// gains).
+    pub mflops_per_vehicle: f64,
+    /// Cascade: the screening model (name and version); empty otherwise.
+    pub screen_model: String,
 }

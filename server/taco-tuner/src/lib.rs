@@ -1,9 +1,17 @@
-//! Gain selection by iterative random search on the learned predictor F̂ (TACO §IV-B).
+//! Gain selection by iterative random search on the learned predictor F̂ (TACO §IV-B), and
+//! its cascade variant for swarm-scale serving (issue 14).
 //!
 //! For every vehicle: N gain candidates uniform in [g_min, g_max]; then, per iteration, N_r
 //! Gaussian perturbations of the best candidate so far plus N fresh uniform samples. The cost of
 //! a candidate is the predicted J = wᵀ F̂(g, o, τ̄). All candidates of all vehicles of a call are
 //! evaluated in one batched forward pass per iteration.
+//!
+//! [`SearchMode::Cascade`] runs the same rounds on a small screening predictor F̂_s distilled
+//! from F̂ (models/train/distill.py), adds the anchors (the vehicle's current gains, when sent,
+//! and the nominal gains) to the first round together with N_r perturbations of the current
+//! gains (warm start: gains change slowly between replans), and re-evaluates the `confirm`
+//! best screened candidates plus the anchors on F̂, whose cost makes the choice. The answer's
+//! prediction is always F̂'s.
 //!
 //! Synchronous, I/O-free and deterministic: every query carries its own RNG stream
 //! ([`RngStream`]: seed, stream), so its result does not depend on the other queries it is
@@ -16,7 +24,9 @@ pub mod api;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use taco_core::{FieldError, GainBounds, NUM_GAINS, NUM_MEASURES, SearchBudget, cost};
+use taco_core::{FieldError, GainBounds, Gains, NUM_GAINS, NUM_MEASURES, SearchBudget, cost};
+
+pub use taco_core::SearchMode;
 
 /// Anything that maps model input rows `[g (8) | context]` to predicted measures in one call
 /// (the ONNX predictor, or an analytic stand-in in tests).
@@ -82,6 +92,8 @@ pub struct Query {
     pub context: Vec<f32>,
     pub weights: [f64; NUM_MEASURES],
     pub rng: RngStream,
+    /// The gains the vehicle flies now (Cascade: warm start and an anchor; ignored in Full).
+    pub current: Option<[f64; NUM_GAINS]>,
 }
 
 /// The search's answer for one vehicle.
@@ -97,19 +109,21 @@ pub struct Choice {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SearchStats {
     pub forward_passes: usize,
+    /// Rows on F̂.
     pub rows_evaluated: usize,
+    /// Rows on the screening predictor F̂_s (Cascade).
+    pub screen_rows_evaluated: usize,
 }
 
-/// Runs the search for every query with one batched forward pass per round.
-pub fn search<P: BatchPredictor>(
-    predictor: &mut P,
+/// Checks the bounds, the budget and every query against a predictor of row width `d`.
+fn check_inputs<E: std::error::Error>(
+    d: usize,
     bounds: &GainBounds,
     queries: &[Query],
     cfg: &SearchBudget,
-) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>> {
+) -> Result<(), SearchError<E>> {
     bounds.validate().map_err(|e| e.under("gain_bounds"))?;
     cfg.validate()?;
-    let d = predictor.input_dim();
     if d < NUM_GAINS {
         return Err(invalid(
             "predictor.input_dim",
@@ -129,6 +143,36 @@ pub fn search<P: BatchPredictor>(
         if let Some(k) = q.weights.iter().position(|v| !v.is_finite()) {
             return Err(invalid(format!("vehicles[{i}].weights[{k}]"), "not finite"));
         }
+        if let Some(g) = &q.current {
+            for (k, v) in g.iter().enumerate() {
+                let [lo, hi] = bounds.0[k];
+                if !(lo..=hi).contains(v) {
+                    return Err(invalid(
+                        format!("vehicles[{i}].current_gains[{k}]"),
+                        format!("{v} is outside the bounds [{lo}, {hi}]"),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Runs the search for every query with one batched forward pass per round ([`SearchMode::Full`]
+/// budgets; a Cascade budget needs [`cascade_search`]).
+pub fn search<P: BatchPredictor>(
+    predictor: &mut P,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>> {
+    let d = predictor.input_dim();
+    check_inputs(d, bounds, queries, cfg)?;
+    if cfg.mode != SearchMode::Full {
+        return Err(invalid(
+            "mode",
+            format!("{} needs a screening predictor", cfg.mode),
+        ));
     }
     let mut stats = SearchStats::default();
     if queries.is_empty() {
@@ -208,6 +252,191 @@ pub fn search<P: BatchPredictor>(
     Ok((out, stats))
 }
 
+/// The nominal gains moved into `bounds` (an anchor of every cascade search).
+fn nominal_in(bounds: &GainBounds) -> [f64; NUM_GAINS] {
+    let g = Gains::NOMINAL.to_array();
+    std::array::from_fn(|k| g[k].clamp(bounds.0[k][0], bounds.0[k][1]))
+}
+
+/// Fills `x` with one row `[g | context]` per candidate; `owner[j]` is row j's query.
+fn rows(
+    x: &mut Vec<f32>,
+    cands: &[[f64; NUM_GAINS]],
+    owner: &[usize],
+    queries: &[Query],
+    d: usize,
+) {
+    x.clear();
+    x.reserve(cands.len() * d);
+    for (g, &i) in cands.iter().zip(owner) {
+        x.extend(g.iter().map(|v| *v as f32));
+        x.extend_from_slice(&queries[i].context);
+    }
+}
+
+/// The [`SearchMode::Cascade`] search (see the module docs): the random-search rounds on
+/// `screen` (F̂_s), then one pass of the `cfg.confirm` best screened candidates and the anchors
+/// of every query on `full` (F̂), whose cost picks the answer (ties: the earlier candidate;
+/// anchors come first, the current gains before the nominal ones).
+pub fn cascade_search<S, P>(
+    screen: &mut S,
+    full: &mut P,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+) -> Result<(Vec<Choice>, SearchStats), SearchError<S::Error>>
+where
+    S: BatchPredictor,
+    P: BatchPredictor<Error = S::Error>,
+{
+    let d = full.input_dim();
+    check_inputs(d, bounds, queries, cfg)?;
+    if cfg.mode != SearchMode::Cascade {
+        return Err(invalid(
+            "mode",
+            format!("expected cascade, got {}", cfg.mode),
+        ));
+    }
+    if screen.input_dim() != d {
+        return Err(invalid(
+            "screen.input_dim",
+            format!("{} differs from the predictor's {d}", screen.input_dim()),
+        ));
+    }
+    let mut stats = SearchStats::default();
+    if queries.is_empty() {
+        return Ok((Vec::new(), stats));
+    }
+    let nominal = nominal_in(bounds);
+    let anchors: Vec<Vec<[f64; NUM_GAINS]>> = queries
+        .iter()
+        .map(|q| q.current.into_iter().chain([nominal]).collect())
+        .collect();
+    let mut rngs: Vec<ChaCha8Rng> = queries.iter().map(|q| q.rng.rng()).collect();
+    let perturb = |centre: &[f64; NUM_GAINS], rng: &mut ChaCha8Rng| -> [f64; NUM_GAINS] {
+        std::array::from_fn(|k| {
+            let n: f64 = StandardNormal.sample(rng);
+            let [lo, hi] = bounds.0[k];
+            (centre[k] + n * cfg.perturbation_std * bounds.width(k)).clamp(lo, hi)
+        })
+    };
+    // Screen: the best so far (perturbation centre) and every non-anchor candidate's cost.
+    let mut best: Vec<Option<(f64, [f64; NUM_GAINS])>> = vec![None; queries.len()];
+    let mut screened: Vec<Vec<(f64, [f64; NUM_GAINS])>> = vec![Vec::new(); queries.len()];
+    let (mut cands, mut owner, mut anchor_row) = (Vec::new(), Vec::new(), Vec::new());
+    let mut x: Vec<f32> = Vec::new();
+    for round in 0..=cfg.iterations {
+        cands.clear();
+        owner.clear();
+        anchor_row.clear();
+        for (i, rng) in rngs.iter_mut().enumerate() {
+            let mut push = |g, is_anchor| {
+                cands.push(g);
+                owner.push(i);
+                anchor_row.push(is_anchor);
+            };
+            if round == 0 {
+                for a in &anchors[i] {
+                    push(*a, true);
+                }
+                if let Some(c) = &queries[i].current {
+                    for _ in 0..cfg.perturbations {
+                        push(perturb(c, rng), false);
+                    }
+                }
+            } else {
+                for _ in 0..cfg.perturbations {
+                    let g = match &best[i] {
+                        Some((_, b)) => perturb(b, rng),
+                        None => uniform(bounds, rng),
+                    };
+                    push(g, false);
+                }
+            }
+            for _ in 0..cfg.uniform_samples {
+                push(uniform(bounds, rng), false);
+            }
+        }
+        rows(&mut x, &cands, &owner, queries, d);
+        let c = screen
+            .predict(&x, cands.len())
+            .map_err(SearchError::Predictor)?;
+        if c.len() != cands.len() {
+            return Err(invalid(
+                "screen",
+                format!("returned {} rows for {}", c.len(), cands.len()),
+            ));
+        }
+        stats.forward_passes += 1;
+        stats.screen_rows_evaluated += cands.len();
+        for (j, c) in c.iter().enumerate() {
+            let i = owner[j];
+            let j_cost = cost(&queries[i].weights, c);
+            if !j_cost.is_finite() {
+                continue;
+            }
+            if best[i].is_none_or(|(b, _)| j_cost < b) {
+                best[i] = Some((j_cost, cands[j]));
+            }
+            if !anchor_row[j] {
+                screened[i].push((j_cost, cands[j]));
+            }
+        }
+    }
+    // Confirm on F̂: anchors first, then the best screened candidates (stable: ties keep the
+    // earlier candidate).
+    cands.clear();
+    owner.clear();
+    for (i, mut list) in screened.into_iter().enumerate() {
+        list.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for g in anchors[i]
+            .iter()
+            .copied()
+            .chain(list.into_iter().take(cfg.confirm).map(|(_, g)| g))
+        {
+            cands.push(g);
+            owner.push(i);
+        }
+    }
+    rows(&mut x, &cands, &owner, queries, d);
+    let c = full
+        .predict(&x, cands.len())
+        .map_err(SearchError::Predictor)?;
+    if c.len() != cands.len() {
+        return Err(invalid(
+            "predictor",
+            format!("returned {} rows for {}", c.len(), cands.len()),
+        ));
+    }
+    stats.forward_passes += 1;
+    stats.rows_evaluated += cands.len();
+    let mut out: Vec<Option<Choice>> = vec![None; queries.len()];
+    for (j, c) in c.iter().enumerate() {
+        let i = owner[j];
+        let j_cost = cost(&queries[i].weights, c);
+        if j_cost.is_finite() && out[i].is_none_or(|b| j_cost < b.cost) {
+            out[i] = Some(Choice {
+                gains: cands[j],
+                predicted: *c,
+                cost: j_cost,
+            });
+        }
+    }
+    let out = out
+        .into_iter()
+        .enumerate()
+        .map(|(i, b)| {
+            b.ok_or_else(|| {
+                invalid(
+                    format!("vehicles[{i}]"),
+                    "the predictor gave no finite cost",
+                )
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((out, stats))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -268,6 +497,7 @@ mod tests {
             context: vec![offset, 0.0, 0.0],
             weights: w,
             rng: RngStream::new(42, 0),
+            current: None,
         }
     }
 
@@ -411,5 +641,115 @@ mod tests {
             "perturbation_std"
         );
         assert_eq!(p.calls, 0, "invalid requests must not reach the predictor");
+    }
+
+    /// The screen of the cascade tests: the bowl with its minimum moved (a screen that is
+    /// wrong in detail, as a distilled model is).
+    fn off_bowl() -> Bowl {
+        let mut b = bowl();
+        b.target[0] += 1.5;
+        b.target[6] -= 40.0;
+        b
+    }
+
+    #[test]
+    fn cascade_confirms_on_the_full_predictor_and_counts_its_rows() {
+        let cfg = SearchBudget::CASCADE;
+        let warm = Query {
+            current: Some([10.0, 10.0, 20.0, 6.0, 6.0, 12.0, 400.0, 40.0]),
+            ..query(0.0)
+        };
+        let qs = vec![query(0.0), warm.clone()];
+        let (mut screen, mut full) = (off_bowl(), bowl());
+        let (c, stats) = cascade_search(&mut screen, &mut full, &bounds(), &qs, &cfg).unwrap();
+        let (s0, f0) = cfg.rows_per_vehicle(false);
+        let (s1, f1) = cfg.rows_per_vehicle(true);
+        assert_eq!(stats.screen_rows_evaluated, s0 + s1);
+        assert_eq!(stats.rows_evaluated, f0 + f1);
+        assert_eq!(stats.forward_passes, cfg.iterations + 2);
+        assert_eq!((screen.calls, full.calls), (cfg.iterations + 1, 1));
+        for ch in &c {
+            // The prediction and cost are F̂'s (the bowl's), not the screen's.
+            let row: Vec<f32> = ch.gains.iter().map(|v| *v as f32).chain([0.0; 3]).collect();
+            let truth = full.predict(&row, 1).unwrap()[0];
+            assert_eq!(ch.predicted, truth);
+            assert!(ch.cost < 0.05, "{ch:?}");
+        }
+        // Never worse on F̂ than the anchors: the current and the nominal gains.
+        for a in [warm.current.unwrap(), Gains::NOMINAL.to_array()] {
+            let row: Vec<f32> = a.iter().map(|v| *v as f32).chain([0.0; 3]).collect();
+            assert!(c[1].cost <= f64::from(full.predict(&row, 1).unwrap()[0][0]));
+        }
+    }
+
+    #[test]
+    fn cascade_keeps_the_current_gains_when_nothing_screened_is_better() {
+        // The vehicle already flies F̂'s optimum: no screened candidate can beat it on F̂.
+        let target = bowl().target;
+        let q = Query {
+            current: Some(target),
+            ..query(0.0)
+        };
+        let (c, _) = cascade_search(
+            &mut off_bowl(),
+            &mut bowl(),
+            &bounds(),
+            &[q],
+            &SearchBudget::CASCADE,
+        )
+        .unwrap();
+        assert_eq!(c[0].gains, target);
+    }
+
+    #[test]
+    fn cascade_is_deterministic_and_independent_of_the_batch() {
+        let cfg = SearchBudget::CASCADE;
+        let on = |stream, current| Query {
+            rng: RngStream::new(7, stream),
+            current,
+            ..query(0.5)
+        };
+        let warm = Some([5.0, 5.0, 10.0, 3.0, 3.0, 8.0, 500.0, 50.0]);
+        let run = |qs: &[Query]| {
+            cascade_search(&mut off_bowl(), &mut bowl(), &bounds(), qs, &cfg)
+                .unwrap()
+                .0
+        };
+        let alone = run(&[on(1, warm)]);
+        let batch = run(&[query(0.0), on(1, warm), on(2, None)]);
+        assert_eq!(alone[0], batch[1]);
+        assert_eq!(alone, run(&[on(1, warm)]));
+    }
+
+    #[test]
+    fn modes_need_their_search_and_the_current_gains_their_bounds() {
+        let cascade = SearchBudget::CASCADE;
+        let e = search(&mut bowl(), &bounds(), &[query(0.0)], &cascade).unwrap_err();
+        assert!(
+            matches!(e, SearchError::InvalidArgument(FieldError { ref field, .. }) if field == "mode")
+        );
+        let full = SearchBudget::default();
+        let e = cascade_search(
+            &mut off_bowl(),
+            &mut bowl(),
+            &bounds(),
+            &[query(0.0)],
+            &full,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, SearchError::InvalidArgument(FieldError { ref field, .. }) if field == "mode")
+        );
+        let mut g = bowl().target;
+        g[6] = 1e4;
+        let q = Query {
+            current: Some(g),
+            ..query(0.0)
+        };
+        let e =
+            cascade_search(&mut off_bowl(), &mut bowl(), &bounds(), &[q], &cascade).unwrap_err();
+        assert!(
+            matches!(e, SearchError::InvalidArgument(FieldError { ref field, .. }) if field == "vehicles[0].current_gains[6]")
+        );
     }
 }

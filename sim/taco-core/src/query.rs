@@ -6,6 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::FieldError;
+use crate::gains::Gains;
 use crate::layout::{Lookahead, ModelKind, Observation};
 use crate::measures::NUM_MEASURES;
 
@@ -18,6 +19,10 @@ pub struct VehicleQuery {
     pub lookahead: Lookahead,
     /// Cost weights w of J = wᵀc; `None` takes the model's defaults.
     pub weights: Option<[f64; NUM_MEASURES]>,
+    /// The gains the vehicle flies now (the last applied answer), if it says: the cascade
+    /// search starts from them and always re-evaluates them (warm start; see
+    /// [`SearchMode::Cascade`]).
+    pub current_gains: Option<Gains>,
 }
 
 impl VehicleQuery {
@@ -27,8 +32,53 @@ impl VehicleQuery {
     }
 }
 
+/// How a search scores its candidates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchMode {
+    /// Every candidate on the predictor F̂ (the paper's random search, §IV-B).
+    #[default]
+    Full,
+    /// Every candidate on a small screening predictor F̂_s distilled from F̂; the
+    /// [`SearchBudget::confirm`] best of them plus the anchors (the vehicle's current gains,
+    /// when it sends them, and the nominal gains) re-evaluated on F̂, which makes the choice.
+    /// Warm start: the first round's N_r perturbations are drawn around the current gains.
+    Cascade,
+}
+
+impl SearchMode {
+    pub const ALL: [SearchMode; 2] = [SearchMode::Full, SearchMode::Cascade];
+
+    /// The name used by command lines, JSON and GetModelInfo.
+    pub fn name(self) -> &'static str {
+        match self {
+            SearchMode::Full => "full",
+            SearchMode::Cascade => "cascade",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == s)
+    }
+
+    /// The budget a server uses for this mode when a request names the mode and nothing else.
+    pub fn default_budget(self) -> SearchBudget {
+        match self {
+            SearchMode::Full => SearchBudget::default(),
+            SearchMode::Cascade => SearchBudget::CASCADE,
+        }
+    }
+}
+
+impl std::fmt::Display for SearchMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The random-search budget (paper §IV-B): N uniform candidates, then `iterations` rounds of
-/// N_r Gaussian perturbations of the best so far plus N fresh uniform ones.
+/// N_r Gaussian perturbations of the best so far plus N fresh uniform ones; in
+/// [`SearchMode::Cascade`] these rounds run on the screening predictor.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SearchBudget {
     /// N: uniform samples in the first round and in every iteration.
@@ -39,6 +89,12 @@ pub struct SearchBudget {
     pub iterations: usize,
     /// Perturbation standard deviation as a fraction of each gain's bound width.
     pub perturbation_std: f64,
+    /// How candidates are scored.
+    #[serde(default)]
+    pub mode: SearchMode,
+    /// Cascade: screened candidates re-evaluated on F̂ (besides the anchors). 0 in Full mode.
+    #[serde(default)]
+    pub confirm: usize,
 }
 
 impl Default for SearchBudget {
@@ -48,6 +104,8 @@ impl Default for SearchBudget {
             perturbations: 256,
             iterations: 2,
             perturbation_std: 0.05,
+            mode: SearchMode::Full,
+            confirm: 0,
         }
     }
 }
@@ -55,10 +113,41 @@ impl Default for SearchBudget {
 impl SearchBudget {
     /// Upper bound on candidates per vehicle; budgets above it are refused.
     pub const MAX_CANDIDATES_PER_VEHICLE: usize = 1 << 16;
+    /// Upper bound on [`SearchBudget::confirm`].
+    pub const MAX_CONFIRM: usize = 1024;
 
-    /// Candidates evaluated per vehicle.
+    /// The cascade's default budget (issue 14; chosen on validation data, see
+    /// server/taco-server/README.md "Search modes").
+    pub const CASCADE: SearchBudget = SearchBudget {
+        uniform_samples: 96,
+        perturbations: 64,
+        iterations: 1,
+        perturbation_std: 0.05,
+        mode: SearchMode::Cascade,
+        confirm: 8,
+    };
+
+    /// Candidates of the random search per vehicle (in Cascade mode: screened ones, without
+    /// the anchors and the warm-start perturbations).
     pub fn candidates_per_vehicle(&self) -> usize {
         self.uniform_samples + self.iterations * (self.perturbations + self.uniform_samples)
+    }
+
+    /// Rows per vehicle on (F̂_s, F̂); `warm`: the vehicle sent its current gains (Cascade:
+    /// anchors are the nominal gains and, when warm, the current gains, whose N_r
+    /// perturbations are screened too).
+    pub fn rows_per_vehicle(&self, warm: bool) -> (usize, usize) {
+        match self.mode {
+            SearchMode::Full => (0, self.candidates_per_vehicle()),
+            SearchMode::Cascade => {
+                let anchors = 1 + usize::from(warm);
+                let perturbed = if warm { self.perturbations } else { 0 };
+                (
+                    self.candidates_per_vehicle() + anchors + perturbed,
+                    self.confirm + anchors,
+                )
+            }
+        }
     }
 
     /// N ≥ 1, σ ∈ (0, 1], at most [`Self::MAX_CANDIDATES_PER_VEHICLE`] candidates.
@@ -80,6 +169,24 @@ impl SearchBudget {
             .checked_add(self.perturbations)
             .and_then(|r| r.checked_mul(self.iterations))
             .and_then(|r| r.checked_add(self.uniform_samples));
+        match self.mode {
+            SearchMode::Full if self.confirm != 0 => {
+                return Err(FieldError::new(
+                    "confirm",
+                    format!(
+                        "only the cascade mode confirms candidates; got {}",
+                        self.confirm
+                    ),
+                ));
+            }
+            SearchMode::Cascade if !(1..=Self::MAX_CONFIRM).contains(&self.confirm) => {
+                return Err(FieldError::new(
+                    "confirm",
+                    format!("must be in 1..={}, got {}", Self::MAX_CONFIRM, self.confirm),
+                ));
+            }
+            _ => {}
+        }
         match n {
             Some(n) if n <= Self::MAX_CANDIDATES_PER_VEHICLE => Ok(()),
             _ => Err(FieldError::new(
@@ -100,6 +207,11 @@ pub struct BudgetRequest {
     pub perturbations: Option<usize>,
     pub iterations: Option<usize>,
     pub perturbation_std: Option<f64>,
+    /// `None`: the server's default mode. A request naming another mode than the server's
+    /// default takes that mode's defaults ([`SearchMode::default_budget`]) for the other
+    /// fields.
+    pub mode: Option<SearchMode>,
+    pub confirm: Option<usize>,
 }
 
 impl BudgetRequest {
@@ -110,12 +222,17 @@ impl BudgetRequest {
             perturbations,
             iterations,
             perturbation_std,
+            mode,
+            confirm,
         } = b;
         Self {
             uniform_samples: Some(uniform_samples),
             perturbations: Some(perturbations),
             iterations: Some(iterations),
             perturbation_std: Some(perturbation_std),
+            mode: Some(mode),
+            // 0 (Full mode) is "unset" on the wire; it resolves to the Full mode's 0.
+            confirm: (confirm != 0).then_some(confirm),
         }
     }
 
@@ -124,12 +241,23 @@ impl BudgetRequest {
         (self != Self::default()).then_some(self)
     }
 
+    /// The budget this request asks for: its mode (or `defaults`' mode), the fields it sets,
+    /// and for the others `defaults`' values when the mode is `defaults`' mode, else that
+    /// mode's [`SearchMode::default_budget`].
     pub fn resolve(&self, defaults: &SearchBudget) -> SearchBudget {
+        let mode = self.mode.unwrap_or(defaults.mode);
+        let base = if mode == defaults.mode {
+            *defaults
+        } else {
+            mode.default_budget()
+        };
         SearchBudget {
-            uniform_samples: self.uniform_samples.unwrap_or(defaults.uniform_samples),
-            perturbations: self.perturbations.unwrap_or(defaults.perturbations),
-            iterations: self.iterations.unwrap_or(defaults.iterations),
-            perturbation_std: self.perturbation_std.unwrap_or(defaults.perturbation_std),
+            uniform_samples: self.uniform_samples.unwrap_or(base.uniform_samples),
+            perturbations: self.perturbations.unwrap_or(base.perturbations),
+            iterations: self.iterations.unwrap_or(base.iterations),
+            perturbation_std: self.perturbation_std.unwrap_or(base.perturbation_std),
+            mode,
+            confirm: self.confirm.unwrap_or(base.confirm),
         }
     }
 }
@@ -169,7 +297,53 @@ mod tests {
             perturbations: 3,
             iterations: 1,
             perturbation_std: 0.2,
+            ..SearchBudget::default()
         };
         assert_eq!(BudgetRequest::exactly(exact).resolve(&d), exact);
+        // Another mode than the default's: that mode's defaults for the unset fields.
+        let cascade = BudgetRequest {
+            mode: Some(SearchMode::Cascade),
+            confirm: Some(3),
+            ..Default::default()
+        }
+        .resolve(&d);
+        assert_eq!(
+            cascade,
+            SearchBudget {
+                confirm: 3,
+                ..SearchBudget::CASCADE
+            }
+        );
+        let back = BudgetRequest {
+            mode: Some(SearchMode::Full),
+            ..Default::default()
+        }
+        .resolve(&SearchBudget::CASCADE);
+        assert_eq!(back, SearchBudget::default());
+    }
+
+    #[test]
+    fn modes_validate_their_confirm_count_and_count_rows() {
+        let c = SearchBudget::CASCADE;
+        assert!(c.validate().is_ok());
+        for bad in [0, SearchBudget::MAX_CONFIRM + 1] {
+            let e = SearchBudget { confirm: bad, ..c }.validate().unwrap_err();
+            assert_eq!(e.field, "confirm");
+        }
+        let e = SearchBudget {
+            confirm: 2,
+            ..SearchBudget::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "confirm");
+        // Cold (nominal only) and warm (current + nominal) vehicles.
+        assert_eq!(c.rows_per_vehicle(false), (256 + 1, 8 + 1));
+        assert_eq!(c.rows_per_vehicle(true), (256 + 2 + 64, 8 + 2));
+        assert_eq!(SearchBudget::default().rows_per_vehicle(true), (0, 1280));
+        for m in SearchMode::ALL {
+            assert_eq!(SearchMode::from_name(m.name()), Some(m));
+            assert_eq!(m.default_budget().mode, m);
+        }
     }
 }

@@ -163,6 +163,7 @@ pub fn query(id: &str, offset_m: f64) -> pb::VehicleQuery {
             offset_m, 1.0,
         ))),
         weights: None,
+        current_gains: None,
     }
 }
 
@@ -217,5 +218,8 @@ pub fn small_budget() -> pb::SearchBudget {
         perturbations: 32,
         iterations: 2,
         perturbation_std: 0.05,
+        // The server's default mode.
+        mode: pb::SearchMode::Unspecified as i32,
+        confirm_candidates: 0,
     }
 }

@@ -245,6 +245,8 @@ async fn every_metric_the_dashboard_queries_is_exported() {
             perturbations: 4096,
             iterations: 7,
             perturbation_std: 0.05,
+            mode: pb::SearchMode::Full as i32,
+            confirm_candidates: 0,
         }),
         seed: Some(3),
     };
