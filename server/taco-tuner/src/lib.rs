@@ -158,6 +158,84 @@ fn check_inputs<E: std::error::Error>(
     Ok(())
 }
 
+/// A Gaussian perturbation of `centre` (σ = `std` × each gain's bound width), clamped to the
+/// bounds; one normal draw per gain, in gain order.
+fn perturb(
+    centre: &[f64; NUM_GAINS],
+    bounds: &GainBounds,
+    std: f64,
+    rng: &mut impl Rng,
+) -> [f64; NUM_GAINS] {
+    std::array::from_fn(|k| {
+        let n: f64 = StandardNormal.sample(rng);
+        let [lo, hi] = bounds.0[k];
+        (centre[k] + n * std * bounds.width(k)).clamp(lo, hi)
+    })
+}
+
+/// Fills `x` with one row `[g | context]` per candidate; `owner[j]` is row j's query.
+fn rows(
+    x: &mut Vec<f32>,
+    cands: &[[f64; NUM_GAINS]],
+    owner: &[usize],
+    queries: &[Query],
+    d: usize,
+) {
+    x.clear();
+    x.reserve(cands.len() * d);
+    for (g, &i) in cands.iter().zip(owner) {
+        x.extend(g.iter().map(|v| *v as f32));
+        x.extend_from_slice(&queries[i].context);
+    }
+}
+
+/// One forward pass of the `n` rows in `x`, checked to return `n` rows (`what` names the
+/// predictor in the error).
+fn pass<P: BatchPredictor>(
+    predictor: &mut P,
+    x: &[f32],
+    n: usize,
+    what: &str,
+) -> Result<Vec<[f32; NUM_MEASURES]>, SearchError<P::Error>> {
+    let c = predictor.predict(x, n).map_err(SearchError::Predictor)?;
+    if c.len() != n {
+        return Err(invalid(what, format!("returned {} rows for {n}", c.len())));
+    }
+    Ok(c)
+}
+
+/// Keeps the candidate if its cost is finite and below the best so far (NaN predictions never
+/// win; ties keep the earlier candidate).
+fn keep_best(
+    best: &mut Option<Choice>,
+    gains: [f64; NUM_GAINS],
+    predicted: [f32; NUM_MEASURES],
+    cost: f64,
+) {
+    if cost.is_finite() && best.is_none_or(|b| cost < b.cost) {
+        *best = Some(Choice {
+            gains,
+            predicted,
+            cost,
+        });
+    }
+}
+
+/// Every query's choice, or an error naming the first query without a finite cost.
+fn choices<E: std::error::Error>(best: Vec<Option<Choice>>) -> Result<Vec<Choice>, SearchError<E>> {
+    best.into_iter()
+        .enumerate()
+        .map(|(i, b)| {
+            b.ok_or_else(|| {
+                invalid(
+                    format!("vehicles[{i}]"),
+                    "the predictor gave no finite cost",
+                )
+            })
+        })
+        .collect()
+}
+
 /// Runs the search for every query with one batched forward pass per round ([`SearchMode::Full`]
 /// budgets; a Cascade budget needs [`cascade_search`]).
 pub fn search<P: BatchPredictor>(
@@ -180,98 +258,43 @@ pub fn search<P: BatchPredictor>(
     }
     let mut rngs: Vec<ChaCha8Rng> = queries.iter().map(|q| q.rng.rng()).collect();
     let mut best: Vec<Option<Choice>> = vec![None; queries.len()];
-    let mut cands: Vec<[f64; NUM_GAINS]> = Vec::new();
+    let (mut cands, mut owner) = (Vec::new(), Vec::new());
     let mut x: Vec<f32> = Vec::new();
     for round in 0..=cfg.iterations {
         cands.clear();
-        let per = if round == 0 {
-            cfg.uniform_samples
-        } else {
-            cfg.uniform_samples + cfg.perturbations
-        };
+        owner.clear();
         for (i, rng) in rngs.iter_mut().enumerate() {
             if round > 0 {
                 for _ in 0..cfg.perturbations {
                     cands.push(match &best[i] {
-                        Some(b) => std::array::from_fn(|k| {
-                            let n: f64 = StandardNormal.sample(rng);
-                            let [lo, hi] = bounds.0[k];
-                            (b.gains[k] + n * cfg.perturbation_std * bounds.width(k)).clamp(lo, hi)
-                        }),
+                        Some(b) => perturb(&b.gains, bounds, cfg.perturbation_std, rng),
                         // No finite prediction yet: keep exploring.
                         None => uniform(bounds, rng),
                     });
+                    owner.push(i);
                 }
             }
             for _ in 0..cfg.uniform_samples {
                 cands.push(uniform(bounds, rng));
+                owner.push(i);
             }
         }
-        x.clear();
-        x.reserve(cands.len() * d);
-        for (j, g) in cands.iter().enumerate() {
-            x.extend(g.iter().map(|v| *v as f32));
-            x.extend_from_slice(&queries[j / per].context);
-        }
-        let c = predictor
-            .predict(&x, cands.len())
-            .map_err(SearchError::Predictor)?;
-        if c.len() != cands.len() {
-            return Err(invalid(
-                "predictor",
-                format!("returned {} rows for {}", c.len(), cands.len()),
-            ));
-        }
+        rows(&mut x, &cands, &owner, queries, d);
+        let c = pass(predictor, &x, cands.len(), "predictor")?;
         stats.forward_passes += 1;
         stats.rows_evaluated += cands.len();
-        for (j, (g, c)) in cands.iter().zip(&c).enumerate() {
-            let i = j / per;
-            let j_cost = cost(&queries[i].weights, c);
-            // NaN predictions never win; ties keep the earlier candidate.
-            if j_cost.is_finite() && best[i].is_none_or(|b| j_cost < b.cost) {
-                best[i] = Some(Choice {
-                    gains: *g,
-                    predicted: *c,
-                    cost: j_cost,
-                });
-            }
+        for (j, c) in c.iter().enumerate() {
+            let i = owner[j];
+            keep_best(&mut best[i], cands[j], *c, cost(&queries[i].weights, c));
         }
     }
-    let out = best
-        .into_iter()
-        .enumerate()
-        .map(|(i, b)| {
-            b.ok_or_else(|| {
-                invalid(
-                    format!("vehicles[{i}]"),
-                    "the predictor gave no finite cost",
-                )
-            })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok((out, stats))
+    Ok((choices(best)?, stats))
 }
 
 /// The nominal gains moved into `bounds` (an anchor of every cascade search).
 fn nominal_in(bounds: &GainBounds) -> [f64; NUM_GAINS] {
     let g = Gains::NOMINAL.to_array();
     std::array::from_fn(|k| g[k].clamp(bounds.0[k][0], bounds.0[k][1]))
-}
-
-/// Fills `x` with one row `[g | context]` per candidate; `owner[j]` is row j's query.
-fn rows(
-    x: &mut Vec<f32>,
-    cands: &[[f64; NUM_GAINS]],
-    owner: &[usize],
-    queries: &[Query],
-    d: usize,
-) {
-    x.clear();
-    x.reserve(cands.len() * d);
-    for (g, &i) in cands.iter().zip(owner) {
-        x.extend(g.iter().map(|v| *v as f32));
-        x.extend_from_slice(&queries[i].context);
-    }
 }
 
 /// The [`SearchMode::Cascade`] search (see the module docs): the random-search rounds on
@@ -313,15 +336,9 @@ where
         .map(|q| q.current.into_iter().chain([nominal]).collect())
         .collect();
     let mut rngs: Vec<ChaCha8Rng> = queries.iter().map(|q| q.rng.rng()).collect();
-    let perturb = |centre: &[f64; NUM_GAINS], rng: &mut ChaCha8Rng| -> [f64; NUM_GAINS] {
-        std::array::from_fn(|k| {
-            let n: f64 = StandardNormal.sample(rng);
-            let [lo, hi] = bounds.0[k];
-            (centre[k] + n * cfg.perturbation_std * bounds.width(k)).clamp(lo, hi)
-        })
-    };
+    let std = cfg.perturbation_std;
     // Screen: the best so far (perturbation centre) and every non-anchor candidate's cost.
-    let mut best: Vec<Option<(f64, [f64; NUM_GAINS])>> = vec![None; queries.len()];
+    let mut best: Vec<Option<Choice>> = vec![None; queries.len()];
     let mut screened: Vec<Vec<(f64, [f64; NUM_GAINS])>> = vec![Vec::new(); queries.len()];
     let (mut cands, mut owner, mut anchor_row) = (Vec::new(), Vec::new(), Vec::new());
     let mut x: Vec<f32> = Vec::new();
@@ -341,13 +358,13 @@ where
                 }
                 if let Some(c) = &queries[i].current {
                     for _ in 0..cfg.perturbations {
-                        push(perturb(c, rng), false);
+                        push(perturb(c, bounds, std, rng), false);
                     }
                 }
             } else {
                 for _ in 0..cfg.perturbations {
                     let g = match &best[i] {
-                        Some((_, b)) => perturb(b, rng),
+                        Some(b) => perturb(&b.gains, bounds, std, rng),
                         None => uniform(bounds, rng),
                     };
                     push(g, false);
@@ -358,27 +375,14 @@ where
             }
         }
         rows(&mut x, &cands, &owner, queries, d);
-        let c = screen
-            .predict(&x, cands.len())
-            .map_err(SearchError::Predictor)?;
-        if c.len() != cands.len() {
-            return Err(invalid(
-                "screen",
-                format!("returned {} rows for {}", c.len(), cands.len()),
-            ));
-        }
+        let c = pass(screen, &x, cands.len(), "screen")?;
         stats.forward_passes += 1;
         stats.screen_rows_evaluated += cands.len();
         for (j, c) in c.iter().enumerate() {
             let i = owner[j];
             let j_cost = cost(&queries[i].weights, c);
-            if !j_cost.is_finite() {
-                continue;
-            }
-            if best[i].is_none_or(|(b, _)| j_cost < b) {
-                best[i] = Some((j_cost, cands[j]));
-            }
-            if !anchor_row[j] {
+            keep_best(&mut best[i], cands[j], *c, j_cost);
+            if j_cost.is_finite() && !anchor_row[j] {
                 screened[i].push((j_cost, cands[j]));
             }
         }
@@ -399,42 +403,15 @@ where
         }
     }
     rows(&mut x, &cands, &owner, queries, d);
-    let c = full
-        .predict(&x, cands.len())
-        .map_err(SearchError::Predictor)?;
-    if c.len() != cands.len() {
-        return Err(invalid(
-            "predictor",
-            format!("returned {} rows for {}", c.len(), cands.len()),
-        ));
-    }
+    let c = pass(full, &x, cands.len(), "predictor")?;
     stats.forward_passes += 1;
     stats.rows_evaluated += cands.len();
     let mut out: Vec<Option<Choice>> = vec![None; queries.len()];
     for (j, c) in c.iter().enumerate() {
         let i = owner[j];
-        let j_cost = cost(&queries[i].weights, c);
-        if j_cost.is_finite() && out[i].is_none_or(|b| j_cost < b.cost) {
-            out[i] = Some(Choice {
-                gains: cands[j],
-                predicted: *c,
-                cost: j_cost,
-            });
-        }
+        keep_best(&mut out[i], cands[j], *c, cost(&queries[i].weights, c));
     }
-    let out = out
-        .into_iter()
-        .enumerate()
-        .map(|(i, b)| {
-            b.ok_or_else(|| {
-                invalid(
-                    format!("vehicles[{i}]"),
-                    "the predictor gave no finite cost",
-                )
-            })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok((out, stats))
+    Ok((choices(out)?, stats))
 }
 
 #[cfg(test)]
