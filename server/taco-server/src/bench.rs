@@ -119,6 +119,24 @@ pub fn percentiles(mut d: Vec<Duration>) -> Percentiles {
     }
 }
 
+/// A vehicle exactly on `poly` at time `t_s`: the reference's position and velocity, the
+/// attitude and body rates of differential flatness.
+fn on_reference(poly: &taco_sim::traj::PiecewisePolynomial, t_s: f64) -> Observation {
+    let f = poly.eval(t_s);
+    let (q, w) = flat_attitude(
+        f.acc_world_m_s2,
+        f.jerk_world_m_s3,
+        f.yaw_rad,
+        f.yaw_rate_rad_s,
+    );
+    Observation {
+        vel_world_m_s: f.vel_world_m_s,
+        quat_xyzw: q,
+        omega_body_rad_s: w,
+        pos_world_m: Some(f.pos_world_m),
+    }
+}
+
 /// A random MinSnap trajectory and a vehicle near it at time `t_s`.
 fn scenario(rng: &mut ChaCha8Rng) -> (taco_sim::traj::PiecewisePolynomial, f64, Observation) {
     let sampler =
@@ -132,21 +150,11 @@ fn scenario(rng: &mut ChaCha8Rng) -> (taco_sim::traj::PiecewisePolynomial, f64, 
         };
         let poly = ms.into_polynomial();
         let t = rng.random::<f64>() * (poly.total_duration_s() - 1.0).max(0.1);
-        let f = poly.eval(t);
-        let (q, w) = flat_attitude(
-            f.acc_world_m_s2,
-            f.jerk_world_m_s3,
-            f.yaw_rad,
-            f.yaw_rate_rad_s,
-        );
-        let pos =
-            std::array::from_fn(|a| f.pos_world_m[a] + 0.05 * (2.0 * rng.random::<f64>() - 1.0));
-        let obs = Observation {
-            vel_world_m_s: f.vel_world_m_s,
-            quat_xyzw: q,
-            omega_body_rad_s: w,
-            pos_world_m: Some(pos),
-        };
+        let mut obs = on_reference(&poly, t);
+        let r = obs.pos_world_m.unwrap_or_default();
+        obs.pos_world_m = Some(std::array::from_fn(|a| {
+            r[a] + 0.05 * (2.0 * rng.random::<f64>() - 1.0)
+        }));
         return (poly, t, obs);
     }
 }
@@ -165,22 +173,11 @@ fn warm_queries(
             let (poly, t, obs) = scenario(&mut rng);
             let pos = obs.pos_world_m.unwrap_or_default();
             let tp = (t - 0.5).max(0.0);
-            let f = poly.eval(tp);
-            let (q, w) = flat_attitude(
-                f.acc_world_m_s2,
-                f.jerk_world_m_s3,
-                f.yaw_rad,
-                f.yaw_rate_rad_s,
-            );
+            let obs_before = on_reference(&poly, tp);
             let before = VehicleQuery {
                 vehicle_id: format!("q{i}-0.5s"),
-                obs: Observation {
-                    vel_world_m_s: f.vel_world_m_s,
-                    quat_xyzw: q,
-                    omega_body_rad_s: w,
-                    pos_world_m: Some(f.pos_world_m),
-                },
-                lookahead: query_lookahead(&poly, tp, f.pos_world_m),
+                lookahead: query_lookahead(&poly, tp, obs_before.pos_world_m.unwrap_or_default()),
+                obs: obs_before,
                 weights: None,
                 current_gains: None,
             };
