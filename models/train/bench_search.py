@@ -198,6 +198,109 @@ class TorchCascade(TorchSearch):
         return g[idx, arg].numpy(), c[idx, arg].numpy(), j_min.numpy()
 
 
+class TorchProposal(TorchSearch):
+    """The proposal search of server/taco-tuner `proposal_search` in torch ops: one pass of the
+    proposal network π, then round 0 on F̂ with the current gains, the nominal gains and the K
+    proposals, then `iterations` rounds of N_r perturbations of the best so far (plus N
+    uniform samples) on F̂."""
+
+    def __init__(self, proposer, full: TacoMLP, bounds, n_uniform, n_perturb, iterations,
+                 perturbation_std, seed=0):
+        super().__init__(full, bounds, n_uniform, n_perturb, iterations, perturbation_std, seed)
+        self.proposer = proposer.eval()
+        self.proposal_rows = 0
+
+    @torch.inference_mode()
+    def __call__(self, context: np.ndarray, weights: np.ndarray, current: np.ndarray):
+        ctx = torch.from_numpy(np.ascontiguousarray(context, dtype=np.float32))
+        w = torch.from_numpy(np.ascontiguousarray(weights, dtype=np.float32))
+        cur = torch.from_numpy(np.ascontiguousarray(current, dtype=np.float32))
+        v, dc = ctx.shape
+        heads = self.proposer(torch.cat([ctx, w], dim=1)).clamp(self.lo, self.hi)  # [V, K, 8]
+        self.proposal_rows += v
+        nominal = torch.tensor(TorchCascade.NOMINAL).clamp(self.lo, self.hi).expand(v, NUM_GAINS)
+        best_g, best_j, best_c = cur, torch.full((v,), float("inf")), None
+        for rnd in range(self.iterations + 1):
+            if rnd == 0:
+                parts = [torch.stack([cur, nominal], dim=1), heads]
+            else:
+                noise = torch.randn(v, self.n_perturb, NUM_GAINS, generator=self.gen)
+                parts = [(best_g[:, None, :] + noise * (self.std * self.width)).clamp(self.lo,
+                                                                                     self.hi)]
+            if self.n_uniform:
+                parts.append(self._uniform(v, self.n_uniform))
+            g = torch.cat(parts, dim=1)
+            per = g.shape[1]
+            x = torch.cat([g, ctx[:, None, :].expand(v, per, dc)], dim=2).reshape(v * per, -1)
+            c = self.model(x).reshape(v, per, -1)
+            j = (c * w[:, None, :]).sum(dim=2)
+            j = torch.where(torch.isfinite(j), j, torch.inf)
+            j_min, arg = j.min(dim=1)
+            better = j_min < best_j
+            idx = torch.arange(v)
+            best_g = torch.where(better[:, None], g[idx, arg], best_g)
+            best_c = c[idx, arg] if best_c is None else torch.where(better[:, None],
+                                                                    c[idx, arg], best_c)
+            best_j = torch.where(better, j_min, best_j)
+            self.forward_passes += 1
+            self.rows += v * per
+        return best_g.numpy(), best_c.numpy(), best_j.numpy()
+
+
+def proposal_main(args) -> dict:
+    """`--mode proposal`: the torch proposal search on the metadata's proposal_model."""
+    from .proposal import proposal_from_onnx
+    with open(args.metadata) as f:
+        meta = json.load(f)
+    pmeta_path = os.path.join(os.path.dirname(args.metadata), meta["proposal_model"])
+    with open(pmeta_path) as f:
+        pmeta = json.load(f)
+    full = load_model(os.path.join(os.path.dirname(args.metadata), meta["onnx"]))
+    proposer = proposal_from_onnx(os.path.join(os.path.dirname(pmeta_path), pmeta["onnx"]))
+    bounds = np.asarray(meta["gain_bounds"], dtype=np.float64)
+    n_uniform, n_perturb, iterations = (int(x) for x in args.budget.split(","))
+    v = args.vehicles
+    contexts, weights, current = warm_inputs(meta, bounds, v)
+    results = []
+    for t in [int(x) for x in args.threads.split(",") if x.strip()]:
+        torch.set_num_threads(t)
+        la0 = load()
+        search = TorchProposal(proposer, full, bounds, n_uniform, n_perturb, iterations, args.std,
+                               seed=args.seed)
+        samples, (bg, bc, bj) = bench_torch_cascade(search, contexts, weights, current,
+                                                    args.requests, args.warmup)
+        assert np.all((bg >= bounds[:, 0] - 1e-6) & (bg <= bounds[:, 1] + 1e-6))
+        n = args.warmup + args.requests
+        results.append({"threads": t, "torch_proposal": summary_ms(samples),
+                        "full_rows_per_request": search.rows / n,
+                        "proposal_rows_per_request": search.proposal_rows / n,
+                        "forward_passes_per_request": search.forward_passes / n,
+                        "loadavg_before": la0, "loadavg_after": load()})
+    flops = (int(pmeta["flops_per_row"]), mlp_flops_per_row(full))
+    out = {"what": "proposal search in PyTorch (CPU, float32)",
+           "budget": {"uniform_samples": n_uniform, "perturbations": n_perturb,
+                      "iterations": iterations, "perturbation_std": args.std},
+           "vehicles": v, "flops_per_row": {"proposal": flops[0], "full": flops[1]},
+           "heads": proposer.heads,
+           "env": {"torch": torch.__version__, "python": platform.python_version()},
+           "results": results}
+    print(f"proposal N={n_uniform} N_r={n_perturb} iterations={iterations} σ={args.std}; "
+          f"{v} vehicle(s); π {flops[0] / 1e3:.1f} kFLOP/row ({proposer.heads} heads), full "
+          f"{flops[1] / 1e6:.3f} MFLOP/row\n")
+    print("| threads | torch proposal p50 / p99 / mean (ms) | π + full rows | passes on F̂ |")
+    print("|---|---|---|---|")
+    for r in results:
+        s_ = r["torch_proposal"]
+        print(f"| {r['threads']} | {s_['p50_ms']:.2f} / {s_['p99_ms']:.2f} / {s_['mean_ms']:.2f} "
+              f"| {r['proposal_rows_per_request']:.0f} + {r['full_rows_per_request']:.0f} "
+              f"| {r['forward_passes_per_request']:.0f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+            f.write("\n")
+    return out
+
+
 def bench_torch_cascade(search: TorchCascade, contexts, weights, current, requests: int,
                         warmup: int):
     samples = []
@@ -209,6 +312,20 @@ def bench_torch_cascade(search: TorchCascade, contexts, weights, current, reques
         if r >= warmup:
             samples.append(time.perf_counter_ns() - t0)
     return samples, out
+
+
+def warm_inputs(meta: dict, bounds: np.ndarray, v: int):
+    """Requests of `v` vehicles for the cascade and proposal benchmarks: contexts from the
+    model's parity fixture (one [V, D−8] array per request), the default weights and current
+    gains 10 % above the nominal ones (clamped)."""
+    fixture = os.path.join(MODELS, "fixtures", os.path.splitext(meta["onnx"])[0] + "_parity.json")
+    with open(fixture) as f:
+        ctx_pool = np.asarray(json.load(f)["inputs"], dtype=np.float32)[:, NUM_GAINS:]
+    contexts = [np.stack([ctx_pool[(r * v + i) % len(ctx_pool)] for i in range(v)])
+                for r in range(len(ctx_pool))]
+    weights = np.tile(np.asarray(meta["default_cost_weights"], dtype=np.float32), (v, 1))
+    current = np.tile(np.asarray(TorchCascade.NOMINAL, dtype=np.float32) * 1.1, (v, 1))
+    return contexts, weights, np.clip(current, bounds[:, 0], bounds[:, 1]).astype(np.float32)
 
 
 def cascade_main(args) -> dict:
@@ -223,14 +340,7 @@ def cascade_main(args) -> dict:
     bounds = np.asarray(meta["gain_bounds"], dtype=np.float64)
     n_uniform, n_perturb, iterations, confirm = (int(x) for x in args.budget.split(","))
     v = args.vehicles
-    fixture = os.path.join(MODELS, "fixtures", os.path.splitext(meta["onnx"])[0] + "_parity.json")
-    with open(fixture) as f:
-        ctx_pool = np.asarray(json.load(f)["inputs"], dtype=np.float32)[:, NUM_GAINS:]
-    contexts = [np.stack([ctx_pool[(r * v + i) % len(ctx_pool)] for i in range(v)])
-                for r in range(len(ctx_pool))]
-    weights = np.tile(np.asarray(meta["default_cost_weights"], dtype=np.float32), (v, 1))
-    current = np.tile(np.asarray(TorchCascade.NOMINAL, dtype=np.float32) * 1.1, (v, 1))
-    current = np.clip(current, bounds[:, 0], bounds[:, 1]).astype(np.float32)
+    contexts, weights, current = warm_inputs(meta, bounds, v)
     results = []
     for t in [int(x) for x in args.threads.split(",") if x.strip()]:
         torch.set_num_threads(t)
@@ -395,15 +505,18 @@ def main(argv=None) -> dict:
     p.add_argument("--metadata", default=os.path.join(MODELS, "full.json"))
     p.add_argument("--checkpoint", default="/work/runs/full/checkpoint.pt",
                    help="training checkpoint, or the exported .onnx (its initializers)")
-    p.add_argument("--mode", choices=("full", "cascade"), default="full",
+    p.add_argument("--mode", choices=("full", "cascade", "proposal"), default="full",
                    help="cascade: --budget is N,N_r,iterations,confirm and the metadata's "
-                        "screen_model is the screen")
+                        "screen_model is the screen; proposal: --budget N,N_r,iterations with "
+                        "the metadata's proposal_model (e.g. --budget 0,24,2 --std 0.1)")
     p.add_argument("--gemm-reps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     if args.mode == "cascade":
         return cascade_main(args)
+    if args.mode == "proposal":
+        return proposal_main(args)
 
     threads = [int(t) for t in args.threads.split(",") if t.strip()]
     n_uniform, n_perturb, iterations = (int(v) for v in args.budget.split(","))

@@ -105,11 +105,12 @@ def search_budget(
     confirm_candidates: int = 0,
 ) -> pb.SearchBudget:
     """A SearchBudget; zero fields take the server's defaults. ``mode``: None (the server's
-    default), "full" or "cascade" (GetModelInfo's ``search_modes``)."""
+    default), "full", "cascade" or "proposal" (GetModelInfo's ``search_modes``)."""
     modes = {None: pb.SEARCH_MODE_UNSPECIFIED, "full": pb.SEARCH_MODE_FULL,
-             "cascade": pb.SEARCH_MODE_CASCADE}
+             "cascade": pb.SEARCH_MODE_CASCADE, "proposal": pb.SEARCH_MODE_PROPOSAL}
     if mode not in modes:
-        raise ValueError(f"mode: expected one of None, 'full', 'cascade', got {mode!r}")
+        raise ValueError(
+            f"mode: expected one of None, 'full', 'cascade', 'proposal', got {mode!r}")
     return pb.SearchBudget(
         uniform_samples=uniform_samples,
         perturbations=perturbations,
@@ -229,7 +230,8 @@ def vehicle_query(
     """One vehicle's question: its state and one reference, a 21 × 3 ``lookahead`` or a
     ``trajectory`` (PiecewisePolynomial / pieces, sampled at ``time_s``; or a
     TrajectoryReference). ``weights``: 8 cost weights, the model's defaults when None.
-    ``current_gains``: the gains the vehicle flies now (the cascade search's warm start)."""
+    ``current_gains``: the gains the vehicle flies now (an anchor of the cascade and proposal
+    searches, and the cascade's warm start)."""
     q = pb.VehicleQuery(vehicle_id=vehicle_id, state=_state(state))
     _set_reference(q, lookahead, trajectory, time_s)
     if weights is not None:

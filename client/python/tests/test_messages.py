@@ -81,6 +81,7 @@ def test_budget_mode_and_current_gains():
     b = search_budget(mode="cascade", confirm_candidates=4)
     assert b.mode == pb.SEARCH_MODE_CASCADE and b.confirm_candidates == 4
     assert search_budget().mode == pb.SEARCH_MODE_UNSPECIFIED
+    assert search_budget(mode="proposal").mode == pb.SEARCH_MODE_PROPOSAL
     with pytest.raises(ValueError, match="mode"):
         search_budget(mode="fastest")
     q = vehicle_query("cf1", state(), lookahead=[[0.0, 0.0, 0.0]] * 21,

@@ -100,8 +100,9 @@ pub struct BudgetArgs {
     pub perturbations: Option<usize>,
     #[arg(long)]
     pub iterations: Option<usize>,
-    /// Search mode: `full` (every candidate on the model) or `cascade` (screened, the best
-    /// re-evaluated on the model; needs a server whose model ships a screening model).
+    /// Search mode: `full` (every candidate on the model), `cascade` (screened, the best
+    /// re-evaluated on the model; needs a server whose model ships a screening model) or
+    /// `proposal` (a learned proposal refined on the model; needs a proposal model).
     #[arg(long, value_parser = parse_search_mode)]
     pub search_mode: Option<SearchMode>,
     /// Cascade: screened candidates re-evaluated on the model.
@@ -110,7 +111,8 @@ pub struct BudgetArgs {
 }
 
 fn parse_search_mode(s: &str) -> Result<SearchMode, String> {
-    SearchMode::from_name(s).ok_or_else(|| format!("`{s}`: expected full or cascade"))
+    SearchMode::from_name(s)
+        .ok_or_else(|| format!("`{s}`: expected one of {}", SearchMode::names()))
 }
 
 impl BudgetArgs {

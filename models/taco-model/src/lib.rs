@@ -49,6 +49,7 @@ pub mod gradient;
 pub mod input;
 pub mod metadata;
 pub mod predictor;
+pub mod proposal;
 pub mod runtime;
 
 pub use error::{InputError, MetadataError, ModelError, Result};
@@ -56,3 +57,4 @@ pub use gradient::{CostGrad, CostGradient};
 pub use input::{Context, Gains, InputBatch, Lookahead, Obs, full_row, notraj_row};
 pub use metadata::ModelMetadata;
 pub use predictor::{Predictor, PredictorConfig};
+pub use proposal::{ProposalMetadata, Proposer};

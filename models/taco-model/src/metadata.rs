@@ -31,6 +31,11 @@ pub struct ModelMetadata {
     /// server's cascade search ranks candidates on it (issue 14).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub screen_model: Option<String>,
+    /// Optional gain proposal model (`X_proposal.json`, format `taco-proposal/1`, trained
+    /// through this model), relative to the metadata file; the server's proposal search
+    /// starts from its outputs (issue 14; see [`crate::proposal`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proposal_model: Option<String>,
     pub input_name: String,
     pub output_name: String,
     pub input_dim: usize,
@@ -268,6 +273,13 @@ impl ModelMetadata {
     pub fn screen_model_path(&self, json_path: &Path) -> Option<PathBuf> {
         let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
         self.screen_model.as_ref().map(|g| dir.join(g))
+    }
+
+    /// The proposal model's metadata file (`proposal_model`), if any, resolved like
+    /// [`ModelMetadata::onnx_path`].
+    pub fn proposal_model_path(&self, json_path: &Path) -> Option<PathBuf> {
+        let dir = json_path.parent().unwrap_or(Path::new("."));
+        self.proposal_model.as_ref().map(|g| dir.join(g))
     }
 
     /// FLOPs of one forward row (2 per multiply-add of the dense layers), from the hidden

@@ -460,6 +460,7 @@ pub fn search_mode_to_pb(m: SearchMode) -> pb::SearchMode {
     match m {
         SearchMode::Full => pb::SearchMode::Full,
         SearchMode::Cascade => pb::SearchMode::Cascade,
+        SearchMode::Proposal => pb::SearchMode::Proposal,
     }
 }
 
@@ -469,9 +470,10 @@ pub fn search_mode_from_pb(v: i32, field: &str) -> Result<Option<SearchMode>> {
         Ok(pb::SearchMode::Unspecified) => Ok(None),
         Ok(pb::SearchMode::Full) => Ok(Some(SearchMode::Full)),
         Ok(pb::SearchMode::Cascade) => Ok(Some(SearchMode::Cascade)),
+        Ok(pb::SearchMode::Proposal) => Ok(Some(SearchMode::Proposal)),
         Err(_) => Err(FieldError::new(
             field,
-            format!("unknown search mode {v} (1 = full, 2 = cascade)"),
+            format!("unknown search mode {v} (1 = full, 2 = cascade, 3 = proposal)"),
         )),
     }
 }

@@ -306,12 +306,7 @@ pub fn run(
     progress("reference budget");
     let j_ref = cost_of(engine, &reference)?;
     let latency_qs = warm_queries(engine, requests.max(1), 11)?;
-    let (flops_screen, flops_full) = engine.flops_per_row();
-    let mflops = |b: &SearchBudget| {
-        let (s, f) = b.rows_per_vehicle(true);
-        (s as f64 * flops_screen + f as f64 * flops_full) / 1e6
-    };
-    let paper_mflops = mflops(&SearchBudget::default());
+    let paper_mflops = engine.mflops_per_vehicle(&SearchBudget::default());
     let point = |e: &mut Engine, b: &SearchBudget, progress: &mut dyn FnMut(&str)| {
         progress(&format!(
             "budget {} N={} N_r={} iterations={} confirm={}",
@@ -336,7 +331,8 @@ pub fn run(
             })?;
             lat.push(t.elapsed());
         }
-        let (screen_rows, rows) = b.rows_per_vehicle(true);
+        let (screen_rows, rows) = e.rows_per_vehicle(b);
+        let mflops = e.mflops_per_vehicle(b);
         let n = js.len().max(1) as f64;
         Ok::<_, ServerError>(BudgetPoint {
             mode: b.mode,
@@ -346,10 +342,10 @@ pub fn run(
             confirm: b.confirm,
             rows_per_vehicle: rows,
             screen_rows_per_vehicle: screen_rows,
-            mflops_per_vehicle: mflops(b),
-            flops_reduction: paper_mflops / mflops(b),
+            mflops_per_vehicle: mflops,
+            flops_reduction: paper_mflops / mflops,
             latency: percentiles(lat),
-            flop_floor_ms: mflops(b) * 1e6 / floor_rate * 1e3,
+            flop_floor_ms: mflops * 1e6 / floor_rate * 1e3,
             mean_regret: js.iter().zip(&j_ref).map(|(j, r)| j - r).sum::<f64>() / n,
             mean_relative_regret: js
                 .iter()
@@ -362,10 +358,12 @@ pub fn run(
     let default = engine.info().default_budget;
     let default_point = point(engine, &default, progress)?;
     let mut points = Vec::new();
-    let has_screen = engine.info().search_modes.len() > 1;
     for b in budgets {
-        if b.mode == SearchMode::Cascade && !has_screen {
-            progress("skipping cascade budgets: the model has no screening model");
+        if !engine.info().search_modes.iter().any(|m| m.mode == b.mode) {
+            progress(&format!(
+                "skipping {} budgets: the model does not serve that mode",
+                b.mode
+            ));
             continue;
         }
         points.push(point(engine, b, progress)?);

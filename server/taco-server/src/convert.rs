@@ -69,6 +69,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         forward_passes,
         rows_evaluated,
         screen_rows_evaluated,
+        proposal_rows_evaluated,
         predictor_mflops,
         coalesced_requests,
     } = *w;
@@ -79,6 +80,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         rows_evaluated: rows_evaluated as u64,
         coalesced_requests: u32::try_from(coalesced_requests).unwrap_or(u32::MAX),
         screen_rows_evaluated: screen_rows_evaluated as u64,
+        proposal_rows_evaluated: proposal_rows_evaluated as u64,
         predictor_mflops,
     }
 }
@@ -303,6 +305,7 @@ fn search_mode_info_to_pb(m: &SearchModeInfo) -> pb::SearchModeInfo {
         default_budget,
         mflops_per_vehicle,
         screen_model,
+        proposal_model,
     } = m;
     pb::SearchModeInfo {
         mode: search_mode_to_pb(*mode) as i32,
@@ -311,6 +314,7 @@ fn search_mode_info_to_pb(m: &SearchModeInfo) -> pb::SearchModeInfo {
         default_budget: Some(budget_to_pb(default_budget)),
         mflops_per_vehicle: *mflops_per_vehicle,
         screen_model: screen_model.clone(),
+        proposal_model: proposal_model.clone(),
     }
 }
 

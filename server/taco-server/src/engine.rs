@@ -8,10 +8,10 @@ use taco_core::{
     BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES,
     SearchBudget, SearchMode, VehicleQuery,
 };
-use taco_model::{ModelError, Predictor, PredictorConfig};
+use taco_model::{ModelError, Predictor, PredictorConfig, Proposer};
 use taco_sim::datagen::query_lookahead;
 use taco_tuner::adapt::{AdaptError, AdaptProblem};
-use taco_tuner::{BatchPredictor, Query, RngStream, SearchError};
+use taco_tuner::{BatchPredictor, GainProposer, Query, RngStream, SearchError};
 
 pub use taco_tuner::api::{
     AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
@@ -19,7 +19,7 @@ pub use taco_tuner::api::{
 };
 
 use crate::error::ServerError;
-use crate::predictor::{GradModel, ModelPredictor};
+use crate::predictor::{GradModel, ModelPredictor, ModelProposer};
 
 /// Engine settings.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -42,6 +42,8 @@ pub struct PreparedOptimize {
     round_rows: usize,
     /// Rows of the whole search on (F̂_s, F̂).
     rows: (usize, usize),
+    /// Rows on the proposal network π (Proposal: one per vehicle).
+    proposal_rows: usize,
 }
 
 impl PreparedOptimize {
@@ -53,9 +55,9 @@ impl PreparedOptimize {
         self.round_rows
     }
 
-    /// Predictor rows of the whole search (all rounds, both predictors).
+    /// Predictor rows of the whole search (all rounds, every network).
     pub fn total_rows(&self) -> usize {
-        self.rows.0 + self.rows.1
+        self.rows.0 + self.rows.1 + self.proposal_rows
     }
 
     /// The resolved budget.
@@ -70,8 +72,12 @@ pub struct Engine {
     predictor: ModelPredictor,
     /// The screening model of cascade searches (when the model's metadata names one).
     screen: Option<ModelPredictor>,
+    /// The gain proposal of proposal searches (when the model's metadata names one).
+    proposer: Option<ModelProposer>,
     /// FLOPs per row of (F̂_s, F̂); 0 where the metadata does not record the widths.
     flops_per_row: (f64, f64),
+    /// FLOPs per row of π (0 without a proposal model).
+    proposal_flops: f64,
     /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
     gradient: Option<GradModel>,
     kind: ModelKind,
@@ -107,6 +113,18 @@ fn check_gain_bounds(
         }
     }
     Ok(())
+}
+
+/// MFLOPs per vehicle that sends its current gains, at budget `b`, with `heads` proposals and
+/// the FLOPs per row of (F̂_s, F̂) and π.
+fn mflops_of(b: &SearchBudget, heads: usize, flops_per_row: (f64, f64), proposal: f64) -> f64 {
+    let (s, f) = b.rows_per_vehicle(true, heads);
+    let pi = if b.mode == SearchMode::Proposal {
+        proposal
+    } else {
+        0.0
+    };
+    (s as f64 * flops_per_row.0 + f as f64 * flops_per_row.1 + pi) / 1e6
 }
 
 /// A screening model must take the same inputs, give the same outputs and share the bounds.
@@ -180,6 +198,28 @@ impl Engine {
             }
             None => None,
         };
+        let proposer = match predictor
+            .metadata()
+            .proposal_model_path(predictor.json_path())
+        {
+            Some(path) => Some(Proposer::load_for(&path, &predictor, predictor.config())?),
+            None => None,
+        };
+        let heads = proposer.as_ref().map_or(0, Proposer::heads);
+        let proposal_flops = proposer
+            .as_ref()
+            .map_or(0.0, |p| p.metadata().flops_per_row);
+        let proposal_name = proposer.as_ref().map(|p| {
+            format!(
+                "{} ({} heads, trained through {})",
+                p.json_path()
+                    .file_name()
+                    .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+                p.heads(),
+                p.metadata().predictor.onnx
+            )
+        });
+        let proposer = proposer.map(|p| ModelProposer::new(p, predictor.config().max_batch));
         let flops = |p: &Predictor| p.metadata().flops_per_row().unwrap_or(0.0);
         let flops_per_row = (screen.as_ref().map_or(0.0, flops), flops(&predictor));
         let screen_name = screen.as_ref().map(|s| {
@@ -217,13 +257,16 @@ impl Engine {
                 "cascade needs a screening model (screen_model in the model metadata)",
             )));
         }
+        if mode == SearchMode::Proposal && proposer.is_none() {
+            return Err(config_error(FieldError::new(
+                "mode",
+                "proposal needs a proposal model (proposal_model in the model metadata)",
+            )));
+        }
         let bounds = predictor.gain_bounds();
         let default_weights = predictor.default_weights();
         let meta = predictor.metadata();
-        let mflops = |b: &SearchBudget| {
-            let (s, f) = b.rows_per_vehicle(true);
-            (s as f64 * flops_per_row.0 + f as f64 * flops_per_row.1) / 1e6
-        };
+        let mflops = |b: &SearchBudget| mflops_of(b, heads, flops_per_row, proposal_flops);
         let budget_of = |m: SearchMode| {
             if m == mode {
                 default_budget
@@ -238,6 +281,7 @@ impl Engine {
             default_budget: budget_of(SearchMode::Full),
             mflops_per_vehicle: mflops(&budget_of(SearchMode::Full)),
             screen_model: String::new(),
+            proposal_model: String::new(),
         }];
         if let Some(name) = screen_name {
             search_modes.push(SearchModeInfo {
@@ -249,6 +293,21 @@ impl Engine {
                 default_budget: budget_of(SearchMode::Cascade),
                 mflops_per_vehicle: mflops(&budget_of(SearchMode::Cascade)),
                 screen_model: name,
+                proposal_model: String::new(),
+            });
+        }
+        if let Some(name) = proposal_name {
+            search_modes.push(SearchModeInfo {
+                mode: SearchMode::Proposal,
+                description: "a learned proposal π(o, τ̄, w) trained through F̂ gives K \
+                              candidates; they, the current gains and the nominal gains are \
+                              evaluated on F̂, then perturbations of the best (a local search \
+                              on F̂)"
+                    .into(),
+                default_budget: budget_of(SearchMode::Proposal),
+                mflops_per_vehicle: mflops(&budget_of(SearchMode::Proposal)),
+                screen_model: String::new(),
+                proposal_model: name,
             });
         }
         let info = ModelInfo {
@@ -271,7 +330,9 @@ impl Engine {
         Ok(Self {
             predictor,
             screen,
+            proposer,
             flops_per_row,
+            proposal_flops,
             gradient,
             kind,
             bounds,
@@ -289,6 +350,16 @@ impl Engine {
     /// FLOPs per row of (the screening model, the model); 0 where unrecorded.
     pub fn flops_per_row(&self) -> (f64, f64) {
         self.flops_per_row
+    }
+
+    /// Rows per vehicle that sends its current gains on (F̂_s, F̂) at budget `b`.
+    pub fn rows_per_vehicle(&self, b: &SearchBudget) -> (usize, usize) {
+        b.rows_per_vehicle(true, self.heads())
+    }
+
+    /// MFLOPs per vehicle that sends its current gains at budget `b` (every network).
+    pub fn mflops_per_vehicle(&self, b: &SearchBudget) -> f64 {
+        mflops_of(b, self.heads(), self.flops_per_row, self.proposal_flops)
     }
 
     pub fn limits(&self) -> &Limits {
@@ -326,10 +397,23 @@ impl Engine {
                 ),
             ));
         }
-        // The largest round: the first one of a cascade (anchors + warm start + N) or a
-        // refinement round (N + N_r).
+        if cfg.mode == SearchMode::Proposal && self.proposer.is_none() {
+            return Err(ServerError::invalid(
+                "budget.mode",
+                format!(
+                    "the model `{}` has no proposal model for the proposal mode \
+                     (proposal_model in its metadata); use SEARCH_MODE_FULL",
+                    self.info.name
+                ),
+            ));
+        }
+        let heads = self.heads();
+        // The largest round: the first one of a cascade (anchors + warm start + N) or of a
+        // proposal search (anchors + K + N), or a refinement round (N + N_r).
         let per_round = match (cfg.mode, cfg.iterations) {
             (SearchMode::Cascade, _) => 2 + cfg.perturbations + cfg.uniform_samples,
+            (SearchMode::Proposal, 0) => 2 + heads + cfg.uniform_samples,
+            (SearchMode::Proposal, _) => (2 + heads).max(cfg.perturbations) + cfg.uniform_samples,
             (SearchMode::Full, 0) => cfg.uniform_samples,
             (SearchMode::Full, _) => cfg.uniform_samples + cfg.perturbations,
         };
@@ -349,6 +433,7 @@ impl Engine {
         }
         let seed = seed.unwrap_or(0);
         let round_rows = vehicles.len() * per_round;
+        let vehicles_len = vehicles.len();
         let mut rows = (0, 0);
         let queries = vehicles
             .iter()
@@ -358,7 +443,7 @@ impl Engine {
                 if let Some(g) = &current {
                     check_gain_bounds(&self.bounds, g, &format!("vehicles[{i}].current_gains"))?;
                 }
-                let (s, f) = cfg.rows_per_vehicle(current.is_some());
+                let (s, f) = cfg.rows_per_vehicle(current.is_some(), heads);
                 rows = (rows.0 + s, rows.1 + f);
                 Ok(Query {
                     context: self.context(v),
@@ -374,7 +459,17 @@ impl Engine {
             cfg,
             round_rows,
             rows,
+            proposal_rows: if cfg.mode == SearchMode::Proposal {
+                vehicles_len
+            } else {
+                0
+            },
         })
+    }
+
+    /// K, the proposal model's heads (0 without one).
+    fn heads(&self) -> usize {
+        self.proposer.as_ref().map_or(0, GainProposer::heads)
     }
 
     /// The search of `cfg`'s mode over `queries`.
@@ -383,29 +478,51 @@ impl Engine {
         queries: &[Query],
         cfg: &SearchBudget,
     ) -> Result<(Vec<taco_tuner::Choice>, taco_tuner::SearchStats), SearchError<ModelError>> {
-        match (cfg.mode, self.screen.as_mut()) {
-            (SearchMode::Full, _) => {
-                taco_tuner::search(&mut self.predictor, &self.bounds, queries, cfg)
-            }
-            (SearchMode::Cascade, Some(screen)) => {
-                taco_tuner::cascade_search(screen, &mut self.predictor, &self.bounds, queries, cfg)
-            }
-            (SearchMode::Cascade, None) => Err(SearchError::InvalidArgument(FieldError::new(
+        let missing = |what: &str| {
+            Err(SearchError::InvalidArgument(FieldError::new(
                 "mode",
-                "the model has no screening model",
-            ))),
+                format!("the model has no {what} model"),
+            )))
+        };
+        match cfg.mode {
+            SearchMode::Full => taco_tuner::search(&mut self.predictor, &self.bounds, queries, cfg),
+            SearchMode::Cascade => match self.screen.as_mut() {
+                Some(screen) => taco_tuner::cascade_search(
+                    screen,
+                    &mut self.predictor,
+                    &self.bounds,
+                    queries,
+                    cfg,
+                ),
+                None => missing("screening"),
+            },
+            SearchMode::Proposal => match self.proposer.as_mut() {
+                Some(pi) => {
+                    taco_tuner::proposal_search(pi, &mut self.predictor, &self.bounds, queries, cfg)
+                }
+                None => missing("proposal"),
+            },
         }
     }
 
-    /// The work counters of rows (F̂_s, F̂).
-    fn work(&self, compute: Duration, passes: usize, rows: (usize, usize), shared: usize) -> Work {
+    /// The work counters of rows (F̂_s, F̂) and `proposal_rows` rows of π.
+    fn work(
+        &self,
+        compute: Duration,
+        passes: usize,
+        rows: (usize, usize),
+        proposal_rows: usize,
+        shared: usize,
+    ) -> Work {
         Work {
             compute,
             forward_passes: passes,
             rows_evaluated: rows.1,
             screen_rows_evaluated: rows.0,
+            proposal_rows_evaluated: proposal_rows,
             predictor_mflops: (rows.0 as f64 * self.flops_per_row.0
-                + rows.1 as f64 * self.flops_per_row.1)
+                + rows.1 as f64 * self.flops_per_row.1
+                + proposal_rows as f64 * self.proposal_flops)
                 / 1e6,
             coalesced_requests: shared,
         }
@@ -467,7 +584,13 @@ impl Engine {
                             })
                             .collect();
                         out[i] = Some(Ok(OptimizeOutcome {
-                            work: self.work(compute, stats.forward_passes, r.rows, members.len()),
+                            work: self.work(
+                                compute,
+                                stats.forward_passes,
+                                r.rows,
+                                r.proposal_rows,
+                                members.len(),
+                            ),
                             choices: mine,
                         }));
                     }
@@ -523,6 +646,7 @@ impl Engine {
                 start.elapsed(),
                 stats.forward_passes,
                 (stats.screen_rows_evaluated, stats.rows_evaluated),
+                stats.proposal_rows_evaluated,
                 1,
             ),
         })
@@ -671,6 +795,7 @@ impl Engine {
                 start.elapsed(),
                 self.predictor.passes_for(rows.len()),
                 (0, rows.len()),
+                0,
                 1,
             ),
         })
@@ -797,7 +922,10 @@ mod tests {
         let info = e.info().clone();
         assert_eq!(info.default_budget, SearchBudget::CASCADE);
         let modes: Vec<_> = info.search_modes.iter().map(|m| m.mode).collect();
-        assert_eq!(modes, [SearchMode::Full, SearchMode::Cascade]);
+        assert_eq!(
+            modes,
+            [SearchMode::Full, SearchMode::Cascade, SearchMode::Proposal]
+        );
         assert!(
             info.search_modes[1]
                 .screen_model
@@ -810,21 +938,12 @@ mod tests {
         let out = e
             .optimize(request(vec![query("cold", 0.0), warm.clone()], Some(3)))
             .unwrap();
-        let (s0, f0) = SearchBudget::CASCADE.rows_per_vehicle(false);
-        let (s1, f1) = SearchBudget::CASCADE.rows_per_vehicle(true);
+        let (s0, f0) = SearchBudget::CASCADE.rows_per_vehicle(false, 0);
+        let (s1, f1) = SearchBudget::CASCADE.rows_per_vehicle(true, 0);
         assert_eq!(out.work.screen_rows_evaluated, s0 + s1);
         assert_eq!(out.work.rows_evaluated, f0 + f1);
         // Never predicted worse than the current or the nominal gains (both re-evaluated).
-        for anchor in [warm.current_gains.unwrap(), Gains::NOMINAL] {
-            let p = e
-                .predict(vec![PredictionRow {
-                    gains: anchor,
-                    query: warm.clone(),
-                }])
-                .unwrap();
-            let j = cost(&info.default_weights, &p.measures[0]);
-            assert!(out.choices[1].cost <= j + 1e-6 * j.abs().max(1.0));
-        }
+        assert_not_worse_than_anchors(&mut e, &warm, out.choices[1].cost);
         // The same request in Full mode: the paper's search, its own default budget.
         let full = e
             .optimize(OptimizeRequest {
@@ -883,6 +1002,84 @@ mod tests {
             invalid_field(Err::<(), _>(err)),
             "config.default_budget.mode"
         );
+    }
+
+    /// `cost` is at most F̂'s cost of `q`'s current gains and of the nominal gains.
+    fn assert_not_worse_than_anchors(e: &mut Engine, q: &VehicleQuery, cost_chosen: f64) {
+        let weights = e.info().default_weights;
+        for anchor in [q.current_gains.unwrap(), Gains::NOMINAL] {
+            let p = e
+                .predict(vec![PredictionRow {
+                    gains: anchor,
+                    query: q.clone(),
+                }])
+                .unwrap();
+            let j = cost(&weights, &p.measures[0]);
+            assert!(
+                cost_chosen <= j + 1e-6 * j.abs().max(1.0),
+                "{cost_chosen} > {j}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_model_with_a_proposal_serves_the_proposal_mode() {
+        let mut e = engine(
+            "tiny_cascade.json",
+            EngineConfig {
+                default_budget: BudgetRequest {
+                    mode: Some(SearchMode::Proposal),
+                    ..BudgetRequest::default()
+                },
+                ..EngineConfig::default()
+            },
+        );
+        let info = e.info().clone();
+        assert_eq!(info.default_budget, SearchBudget::PROPOSAL);
+        let p = &info.search_modes[2];
+        assert_eq!(p.mode, SearchMode::Proposal);
+        assert!(p.proposal_model.starts_with("tiny_proposal.json"), "{p:?}");
+        // 2 heads + current + nominal, then the refinement rounds; plus π's row.
+        let (_, rows) = SearchBudget::PROPOSAL.rows_per_vehicle(true, 2);
+        let (flops_screen, flops_full) = e.flops_per_row();
+        assert_eq!(flops_screen, flops_full, "tiny_cascade screens on itself");
+        let pi_flops = 2.0 * (81.0 * 16.0 + 16.0 * 16.0);
+        assert!(
+            (p.mflops_per_vehicle - (rows as f64 * flops_full + pi_flops) / 1e6).abs() < 1e-9,
+            "{}",
+            p.mflops_per_vehicle
+        );
+        let mut warm = query("warm", 0.2);
+        warm.current_gains = Some(Gains::from_array([
+            9.0, 9.0, 12.0, 5.0, 5.0, 8.0, 450.0, 40.0,
+        ]));
+        let out = e
+            .optimize(request(vec![query("cold", 0.0), warm.clone()], Some(3)))
+            .unwrap();
+        assert_eq!(out.work.rows_evaluated, rows - 1 + rows);
+        assert_eq!(out.work.proposal_rows_evaluated, 2);
+        assert_eq!(out.work.screen_rows_evaluated, 0);
+        // Never predicted worse than the current or the nominal gains.
+        assert_not_worse_than_anchors(&mut e, &warm, out.choices[1].cost);
+        // Coalesced with other requests: the same answers (per-vehicle RNG streams).
+        let a = e
+            .prepare_optimize(request(vec![query("cold", 0.0), warm.clone()], Some(3)))
+            .unwrap();
+        let b = e
+            .prepare_optimize(request(vec![query("other", 0.4)], Some(8)))
+            .unwrap();
+        let both = e.optimize_batch(vec![b, a]);
+        assert_eq!(both[1].as_ref().unwrap().choices, out.choices);
+        // Engines without a proposal model refuse the mode, naming the field.
+        let mut plain = engine("tiny_full.json", EngineConfig::default());
+        let r = OptimizeRequest {
+            budget: BudgetRequest {
+                mode: Some(SearchMode::Proposal),
+                ..BudgetRequest::default()
+            },
+            ..request(vec![query("a", 0.0)], None)
+        };
+        assert_eq!(invalid_field(plain.optimize(r)), "budget.mode");
     }
 
     #[test]

@@ -42,23 +42,26 @@ struct Args {
     /// ONNX Runtime intra-op threads; 0 = one per available CPU.
     #[arg(long, env = "TACO_THREADS", default_value_t = 0)]
     threads: usize,
-    /// Default search mode: `full` (every candidate on the model, the paper's search) or
+    /// Default search mode: `full` (every candidate on the model, the paper's search),
     /// `cascade` (screened on the model's distilled screening model `screen_model`, the best
-    /// re-evaluated on the model; about 39× fewer FLOPs per decision, for large fleets).
+    /// re-evaluated on the model; about 39× fewer FLOPs per decision) or `proposal` (the
+    /// model's learned gain proposal `proposal_model`, refined by a local search on the model;
+    /// about 24× fewer FLOPs per decision).
     #[arg(long, env = "TACO_SEARCH_MODE", default_value = "full", value_parser = parse_mode)]
     mode: ModeArg,
     /// Default N: uniform samples per round (requests' zero budget fields take the defaults;
-    /// unset: the default mode's, full 256, cascade 96).
+    /// unset: the default mode's, full 256, cascade 96, proposal 0).
     #[arg(long)]
     uniform_samples: Option<usize>,
     /// Default N_r: Gaussian perturbations of the best candidate per iteration (full 256,
-    /// cascade 64).
+    /// cascade 64, proposal 48).
     #[arg(long)]
     perturbations: Option<usize>,
-    /// Default refinement iterations (full 2, cascade 1).
+    /// Default refinement iterations (full 2, cascade 1, proposal 1).
     #[arg(long)]
     iterations: Option<usize>,
-    /// Default perturbation std, as a fraction of each gain's bound width, (0, 1] (0.05).
+    /// Default perturbation std, as a fraction of each gain's bound width, (0, 1] (full and
+    /// cascade 0.05, proposal 0.1).
     #[arg(long)]
     perturbation_std: Option<f64>,
     /// Default screened candidates re-evaluated on the model (cascade only; 8).
@@ -110,12 +113,14 @@ enum Command {
         #[arg(long, default_value_t = 100)]
         quality_queries: usize,
         /// Budgets to compare besides the default, separated by `;`: `N,N_r,iterations` (full
-        /// mode) or `c:N,N_r,iterations,confirm` (cascade; needs the model's screening model).
+        /// mode), `c:N,N_r,iterations,confirm` (cascade; needs the model's screening model) or
+        /// `p:N,N_r,iterations` (proposal, σ 0.1; needs the model's proposal model).
         #[arg(
             long,
             default_value = "64,64,1;128,128,1;128,128,2;256,256,1;256,256,3;512,512,2;1024,1024,2;\
                              c:32,32,1,4;c:64,32,1,4;c:64,64,1,8;c:96,64,1,8;c:128,128,1,8;\
-                             c:256,256,2,16;c:512,512,2,32"
+                             c:256,256,2,16;c:512,512,2,32;\
+                             p:0,0,0;p:0,16,1;p:0,24,1;p:0,48,1;p:0,24,2;p:0,32,2;p:8,24,2"
         )]
         budgets: String,
         /// Also write the report as JSON.
@@ -147,16 +152,20 @@ struct ModeArg(Option<SearchMode>);
 fn parse_mode(s: &str) -> Result<ModeArg, String> {
     SearchMode::from_name(s)
         .map(|m| ModeArg(Some(m)))
-        .ok_or_else(|| format!("`{s}`: expected full or cascade"))
+        .ok_or_else(|| format!("`{s}`: expected one of {}", SearchMode::names()))
 }
 
 fn parse_budgets(s: &str) -> Result<Vec<SearchBudget>, String> {
     s.split(';')
         .filter(|p| !p.trim().is_empty())
         .map(|p| {
-            let (mode, nums) = match p.trim().strip_prefix("c:") {
-                Some(rest) => (SearchMode::Cascade, rest),
-                None => (SearchMode::Full, p),
+            let p = p.trim();
+            let (mode, nums) = if let Some(rest) = p.strip_prefix("c:") {
+                (SearchMode::Cascade, rest)
+            } else if let Some(rest) = p.strip_prefix("p:") {
+                (SearchMode::Proposal, rest)
+            } else {
+                (SearchMode::Full, p)
             };
             let v: Vec<usize> = nums
                 .split(',')
@@ -167,16 +176,17 @@ fn parse_budgets(s: &str) -> Result<Vec<SearchBudget>, String> {
                 uniform_samples: n,
                 perturbations: nr,
                 iterations: it,
-                perturbation_std: SearchBudget::default().perturbation_std,
+                perturbation_std: mode.default_budget().perturbation_std,
                 mode,
                 confirm,
             };
             match (mode, &v[..]) {
                 (SearchMode::Full, &[n, nr, it]) if n > 0 => Ok(b(n, nr, it, 0)),
                 (SearchMode::Cascade, &[n, nr, it, c]) if n > 0 && c > 0 => Ok(b(n, nr, it, c)),
+                (SearchMode::Proposal, &[n, nr, it]) => Ok(b(n, nr, it, 0)),
                 _ => Err(format!(
-                    "--budgets `{p}`: expected N,N_r,iterations or c:N,N_r,iterations,confirm \
-                     with N >= 1 and confirm >= 1"
+                    "--budgets `{p}`: expected N,N_r,iterations, c:N,N_r,iterations,confirm or \
+                     p:N,N_r,iterations with N >= 1 (N >= 0 for p:) and confirm >= 1"
                 )),
             }
         })

@@ -1,9 +1,9 @@
 //! Adapter: the ONNX predictor of `taco-model` as the tuner's [`BatchPredictor`].
 
-use taco_core::{GainBounds, ModelKind, NUM_MEASURES};
-use taco_model::{ModelError, ModelMetadata, Predictor};
-use taco_tuner::BatchPredictor;
+use taco_core::{GainBounds, ModelKind, NUM_GAINS, NUM_MEASURES};
+use taco_model::{ModelError, ModelMetadata, Predictor, Proposer};
 use taco_tuner::adapt::CostGradient;
+use taco_tuner::{BatchPredictor, GainProposer};
 
 /// A loaded [`Predictor`] that accepts batches of any size (split into `max_batch` chunks).
 #[derive(Debug)]
@@ -54,6 +54,48 @@ impl BatchPredictor for ModelPredictor {
 
     fn predict(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_MEASURES]>, ModelError> {
         self.inner.predict_chunked(x, rows)
+    }
+}
+
+/// Adapter: a loaded [`Proposer`] as the tuner's [`GainProposer`] (batches of any size, split
+/// into `max_batch` chunks).
+#[derive(Debug)]
+pub struct ModelProposer {
+    inner: Proposer,
+    max_batch: usize,
+}
+
+impl ModelProposer {
+    pub fn new(inner: Proposer, max_batch: usize) -> Self {
+        Self { inner, max_batch }
+    }
+
+    pub fn proposer(&self) -> &Proposer {
+        &self.inner
+    }
+}
+
+impl GainProposer for ModelProposer {
+    type Error = ModelError;
+
+    fn input_dim(&self) -> usize {
+        self.inner.input_dim()
+    }
+
+    fn heads(&self) -> usize {
+        self.inner.heads()
+    }
+
+    fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, ModelError> {
+        let d = self.inner.input_dim();
+        if rows <= self.max_batch || d == 0 {
+            return self.inner.propose(x, rows);
+        }
+        let mut out = Vec::with_capacity(rows * self.inner.heads());
+        for chunk in x.chunks(self.max_batch * d) {
+            out.extend(self.inner.propose(chunk, chunk.len() / d)?);
+        }
+        Ok(out)
     }
 }
 

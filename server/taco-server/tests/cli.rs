@@ -98,5 +98,8 @@ fn cascade_without_a_screening_model_fails_clearly() {
     let out = bin().args(["--mode", "fastest"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("expected full or cascade"), "{err}");
+    assert!(
+        err.contains("expected one of full, cascade, proposal"),
+        "{err}"
+    );
 }

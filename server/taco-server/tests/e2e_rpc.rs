@@ -225,7 +225,7 @@ async fn cascade_mode_over_the_wire() {
             info.default_budget.unwrap().mode,
             pb::SearchMode::Full as i32
         );
-        assert_eq!(info.search_modes.len(), 2);
+        assert_eq!(info.search_modes.len(), 3);
     }
     let server = start("tiny_cascade.json", &["--mode", "cascade"]);
     let mut c = server.client().await;
@@ -238,7 +238,12 @@ async fn cascade_mode_over_the_wire() {
     assert_eq!(b.mode, pb::SearchMode::Cascade as i32);
     assert_eq!((b.uniform_samples, b.confirm_candidates), (96, 8));
     let names: Vec<_> = info.search_modes.iter().map(|m| m.name.as_str()).collect();
-    assert_eq!(names, ["full", "cascade"]);
+    assert_eq!(names, ["full", "cascade", "proposal"]);
+    assert!(
+        info.search_modes[2]
+            .proposal_model
+            .starts_with("tiny_proposal.json (2 heads")
+    );
     let cascade = &info.search_modes[1];
     assert!(cascade.mflops_per_vehicle > 0.0 && !cascade.description.is_empty());
     assert!(info.search_modes[0].mflops_per_vehicle > cascade.mflops_per_vehicle);
@@ -291,6 +296,29 @@ async fn cascade_mode_over_the_wire() {
         .into_inner();
     let t = full.timing.unwrap();
     assert_eq!((t.screen_rows_evaluated, t.rows_evaluated), (0, 1280));
+    // The proposal mode: 2 heads + current + nominal, then 2 rounds of 24 perturbations.
+    let proposal = c
+        .optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![warm.clone(), query("cold", 0.3)],
+            budget: Some(pb::SearchBudget {
+                mode: pb::SearchMode::Proposal as i32,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let t = proposal.timing.unwrap();
+    assert_eq!(
+        (
+            t.screen_rows_evaluated,
+            t.rows_evaluated,
+            t.proposal_rows_evaluated
+        ),
+        (0, (2 + 2 + 48) + (2 + 1 + 48), 2)
+    );
+    assert_eq!(t.forward_passes, 3);
 
     // Bad inputs name their fields.
     let refused = |r: Result<tonic::Response<pb::OptimizeGainsResponse>, tonic::Status>| {
@@ -327,6 +355,19 @@ async fn cascade_mode_over_the_wire() {
             budget: Some(pb::SearchBudget {
                 mode: pb::SearchMode::Cascade as i32,
                 confirm_candidates: 5000,
+                ..Default::default()
+            }),
+            seed: None,
+        })
+        .await,
+    );
+    assert!(msg.starts_with("budget.confirm_candidates"), "{msg}");
+    let msg = refused(
+        c.optimize_gains(pb::OptimizeGainsRequest {
+            vehicles: vec![query("p", 0.0)],
+            budget: Some(pb::SearchBudget {
+                mode: pb::SearchMode::Proposal as i32,
+                confirm_candidates: 2,
                 ..Default::default()
             }),
             seed: None,

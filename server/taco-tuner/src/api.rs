@@ -108,7 +108,9 @@ pub struct Work {
     pub rows_evaluated: usize,
     /// Rows of the screening predictor F̂_s (cascade searches).
     pub screen_rows_evaluated: usize,
-    /// FLOPs of those rows on both predictors, in millions (0 when the model metadata does not
+    /// Rows of the proposal network π (proposal searches: one per vehicle).
+    pub proposal_rows_evaluated: usize,
+    /// FLOPs of those rows on all the networks, in millions (0 when the model metadata does not
     /// record its layer widths).
     pub predictor_mflops: f64,
     /// Requests that shared the forward passes (1: ran alone).
@@ -194,4 +196,6 @@ pub struct SearchModeInfo {
     pub mflops_per_vehicle: f64,
     /// Cascade: the screening model (name and version); empty otherwise.
     pub screen_model: String,
+    /// Proposal: the proposal model (name and heads); empty otherwise.
+    pub proposal_model: String,
 }

@@ -38,6 +38,19 @@ pub trait BatchPredictor {
     fn predict(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_MEASURES]>, Self::Error>;
 }
 
+/// Anything that maps proposal input rows `[context | w]` to K gain vectors each (the ONNX
+/// proposal network π of [`SearchMode::Proposal`], or a stand-in in tests).
+pub trait GainProposer {
+    type Error: std::error::Error + Send + Sync + 'static;
+    /// Row width (the predictor's context + [`NUM_MEASURES`] weights).
+    fn input_dim(&self) -> usize;
+    /// K: gain vectors per row.
+    fn heads(&self) -> usize;
+    /// `x` holds `rows` rows of `input_dim()` values; row r's K proposals are entries
+    /// r·K .. (r+1)·K of the result.
+    fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, Self::Error>;
+}
+
 /// Errors of a search; each names what is wrong.
 #[derive(Debug, thiserror::Error)]
 pub enum SearchError<E: std::error::Error + 'static> {
@@ -113,6 +126,8 @@ pub struct SearchStats {
     pub rows_evaluated: usize,
     /// Rows on the screening predictor F̂_s (Cascade).
     pub screen_rows_evaluated: usize,
+    /// Rows on the proposal network π (Proposal: one per vehicle).
+    pub proposal_rows_evaluated: usize,
 }
 
 /// Checks the bounds, the budget and every query against a predictor of row width `d`.
@@ -256,6 +271,23 @@ pub fn search<P: BatchPredictor>(
     if queries.is_empty() {
         return Ok((Vec::new(), stats));
     }
+    let best = rounds(predictor, bounds, queries, cfg, &[], &mut stats)?;
+    Ok((choices(best)?, stats))
+}
+
+/// The rounds of the random search on `predictor`, one batched pass each: round 0 evaluates
+/// `start[i]` (extra candidates of query i, first; `start` may be empty) and N uniform samples,
+/// every further round N_r perturbations of the best so far and N uniform samples. Returns
+/// each query's best (`None`: no finite cost).
+fn rounds<P: BatchPredictor>(
+    predictor: &mut P,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+    start: &[Vec<[f64; NUM_GAINS]>],
+    stats: &mut SearchStats,
+) -> Result<Vec<Option<Choice>>, SearchError<P::Error>> {
+    let d = predictor.input_dim();
     let mut rngs: Vec<ChaCha8Rng> = queries.iter().map(|q| q.rng.rng()).collect();
     let mut best: Vec<Option<Choice>> = vec![None; queries.len()];
     let (mut cands, mut owner) = (Vec::new(), Vec::new());
@@ -264,7 +296,12 @@ pub fn search<P: BatchPredictor>(
         cands.clear();
         owner.clear();
         for (i, rng) in rngs.iter_mut().enumerate() {
-            if round > 0 {
+            if round == 0 {
+                for g in start.get(i).into_iter().flatten() {
+                    cands.push(*g);
+                    owner.push(i);
+                }
+            } else {
                 for _ in 0..cfg.perturbations {
                     cands.push(match &best[i] {
                         Some(b) => perturb(&b.gains, bounds, cfg.perturbation_std, rng),
@@ -288,7 +325,7 @@ pub fn search<P: BatchPredictor>(
             keep_best(&mut best[i], cands[j], *c, cost(&queries[i].weights, c));
         }
     }
-    Ok((choices(best)?, stats))
+    Ok(best)
 }
 
 /// The nominal gains moved into `bounds` (an anchor of every cascade search).
@@ -412,6 +449,90 @@ where
         keep_best(&mut out[i], cands[j], *c, cost(&queries[i].weights, c));
     }
     Ok((choices(out)?, stats))
+}
+
+/// The [`SearchMode::Proposal`] search (see its docs): one pass of π over every query, then
+/// round 0 on `full` (F̂) with the anchors (current gains, when sent, then the nominal gains),
+/// the K proposals (clamped into `bounds`) and N uniform samples, then `cfg.iterations` rounds
+/// of N_r perturbations of the best so far plus N uniform samples. Ties keep the earlier
+/// candidate, so a proposal wins only when F̂ predicts it strictly better than the anchors.
+pub fn proposal_search<Q, P>(
+    proposer: &mut Q,
+    full: &mut P,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>>
+where
+    Q: GainProposer<Error = P::Error>,
+    P: BatchPredictor,
+{
+    let d = full.input_dim();
+    check_inputs(d, bounds, queries, cfg)?;
+    if cfg.mode != SearchMode::Proposal {
+        return Err(invalid(
+            "mode",
+            format!("expected proposal, got {}", cfg.mode),
+        ));
+    }
+    let width = d - NUM_GAINS + NUM_MEASURES;
+    if proposer.input_dim() != width {
+        return Err(invalid(
+            "proposer.input_dim",
+            format!(
+                "{} differs from the predictor's context + {NUM_MEASURES} weights = {width}",
+                proposer.input_dim()
+            ),
+        ));
+    }
+    let mut stats = SearchStats::default();
+    if queries.is_empty() {
+        return Ok((Vec::new(), stats));
+    }
+    let k = proposer.heads();
+    let mut x: Vec<f32> = Vec::with_capacity(queries.len() * width);
+    for q in queries {
+        x.extend_from_slice(&q.context);
+        x.extend(q.weights.iter().map(|w| *w as f32));
+    }
+    let proposed = proposer
+        .propose(&x, queries.len())
+        .map_err(SearchError::Predictor)?;
+    if proposed.len() != queries.len() * k {
+        return Err(invalid(
+            "proposer",
+            format!(
+                "returned {} gain vectors for {} rows × {k} heads",
+                proposed.len(),
+                queries.len()
+            ),
+        ));
+    }
+    stats.proposal_rows_evaluated = queries.len();
+    let nominal = nominal_in(bounds);
+    // Round 0's anchors and proposals (non-finite heads skipped, the rest clamped).
+    let start: Vec<Vec<[f64; NUM_GAINS]>> = queries
+        .iter()
+        .enumerate()
+        .map(|(i, q)| {
+            let heads = proposed[i * k..(i + 1) * k]
+                .iter()
+                .filter(|g| g.iter().all(|v| v.is_finite()))
+                .map(|g| {
+                    std::array::from_fn(|j| {
+                        let [lo, hi] = bounds.0[j];
+                        f64::from(g[j]).clamp(lo, hi)
+                    })
+                });
+            q.current
+                .into_iter()
+                .chain([nominal])
+                .chain(heads)
+                .collect()
+        })
+        .collect();
+    let best = rounds(full, bounds, queries, cfg, &start, &mut stats)?;
+    Ok((choices(best)?, stats))
 }
 
 #[cfg(test)]
@@ -639,8 +760,8 @@ mod tests {
         let qs = vec![query(0.0), warm.clone()];
         let (mut screen, mut full) = (off_bowl(), bowl());
         let (c, stats) = cascade_search(&mut screen, &mut full, &bounds(), &qs, &cfg).unwrap();
-        let (s0, f0) = cfg.rows_per_vehicle(false);
-        let (s1, f1) = cfg.rows_per_vehicle(true);
+        let (s0, f0) = cfg.rows_per_vehicle(false, 0);
+        let (s1, f1) = cfg.rows_per_vehicle(true, 0);
         assert_eq!(stats.screen_rows_evaluated, s0 + s1);
         assert_eq!(stats.rows_evaluated, f0 + f1);
         assert_eq!(stats.forward_passes, cfg.iterations + 2);
@@ -728,5 +849,127 @@ mod tests {
         assert!(
             matches!(e, SearchError::InvalidArgument(FieldError { ref field, .. }) if field == "vehicles[0].current_gains[6]")
         );
+    }
+
+    /// A proposal network stand-in: K fixed heads, one of them near the bowl's minimum
+    /// (shifted by the context offset, so rows are told apart), and optionally a NaN head.
+    struct Heads {
+        heads: Vec<[f32; NUM_GAINS]>,
+        calls: usize,
+    }
+
+    impl GainProposer for Heads {
+        type Error = Never;
+        fn input_dim(&self) -> usize {
+            3 + NUM_MEASURES
+        }
+        fn heads(&self) -> usize {
+            self.heads.len()
+        }
+        fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, Never> {
+            self.calls += 1;
+            assert_eq!(x.len(), rows * self.input_dim());
+            Ok((0..rows).flat_map(|_| self.heads.clone()).collect())
+        }
+    }
+
+    fn heads() -> Heads {
+        let t = bowl().target;
+        let near: [f32; NUM_GAINS] =
+            std::array::from_fn(|k| (t[k] + 0.02 * bounds().width(k)) as f32);
+        Heads {
+            heads: vec![
+                [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 250.0, 35.0],
+                near,
+                [1e3; NUM_GAINS],
+            ],
+            calls: 0,
+        }
+    }
+
+    #[test]
+    fn proposal_search_refines_the_best_proposal_and_counts_its_rows() {
+        let cfg = SearchBudget::PROPOSAL;
+        let far = [18.0, 18.0, 28.0, 18.0, 18.0, 28.0, 210.0, 31.0];
+        let warm = Query {
+            current: Some(far),
+            ..query(0.0)
+        };
+        let qs = vec![query(0.0), warm];
+        let mut bowl_off = off_bowl();
+        let mut pi = heads();
+        let (c, stats) = proposal_search(&mut pi, &mut bowl_off, &bounds(), &qs, &cfg).unwrap();
+        let k = pi.heads();
+        assert_eq!(stats.proposal_rows_evaluated, 2);
+        assert_eq!(
+            stats.rows_evaluated,
+            cfg.rows_per_vehicle(false, k).1 + cfg.rows_per_vehicle(true, k).1
+        );
+        assert_eq!(stats.forward_passes, cfg.iterations + 1);
+        assert_eq!((pi.calls, bowl_off.calls), (1, cfg.iterations + 1));
+        let t = off_bowl().target;
+        for ch in &c {
+            // Better than every anchor and head: the refinement moved towards the minimum.
+            let near_cost: f64 = (0..NUM_GAINS)
+                .map(|j| ((f64::from(heads().heads[1][j]) - t[j]) / bounds().width(j)).powi(2))
+                .sum();
+            assert!(ch.cost < near_cost, "{ch:?}");
+            for (j, g) in ch.gains.iter().enumerate() {
+                let [lo, hi] = bounds().0[j];
+                assert!((lo..=hi).contains(g), "gain {j} = {g} outside the bounds");
+            }
+        }
+    }
+
+    #[test]
+    fn proposal_search_keeps_the_current_gains_and_skips_non_finite_heads() {
+        let target = bowl().target;
+        let q = Query {
+            current: Some(target),
+            ..query(0.0)
+        };
+        let mut pi = heads();
+        pi.heads.push([f32::NAN; NUM_GAINS]);
+        let (c, _) = proposal_search(
+            &mut pi,
+            &mut bowl(),
+            &bounds(),
+            &[q],
+            &SearchBudget::PROPOSAL,
+        )
+        .unwrap();
+        assert_eq!(c[0].gains, target);
+    }
+
+    #[test]
+    fn proposal_search_is_deterministic_and_checks_its_inputs() {
+        let cfg = SearchBudget::PROPOSAL;
+        let on = |stream| Query {
+            rng: RngStream::new(9, stream),
+            ..query(0.5)
+        };
+        let run = |qs: &[Query]| {
+            proposal_search(&mut heads(), &mut bowl(), &bounds(), qs, &cfg)
+                .unwrap()
+                .0
+        };
+        let alone = run(&[on(1)]);
+        assert_eq!(alone[0], run(&[query(0.0), on(1), on(2)])[1]);
+        assert_eq!(alone, run(&[on(1)]));
+        let field = |e: SearchError<Never>| match e {
+            SearchError::InvalidArgument(FieldError { field, .. }) => field,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        };
+        let full = SearchBudget::default();
+        let e = proposal_search(&mut heads(), &mut bowl(), &bounds(), &[on(1)], &full);
+        assert_eq!(field(e.unwrap_err()), "mode");
+        let mut wide = bowl();
+        wide.context = 4;
+        let q = Query {
+            context: vec![0.0; 4],
+            ..on(1)
+        };
+        let e = proposal_search(&mut heads(), &mut wide, &bounds(), &[q], &cfg);
+        assert_eq!(field(e.unwrap_err()), "proposer.input_dim");
     }
 }

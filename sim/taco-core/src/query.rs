@@ -44,16 +44,23 @@ pub enum SearchMode {
     /// when it sends them, and the nominal gains) re-evaluated on F̂, which makes the choice.
     /// Warm start: the first round's N_r perturbations are drawn around the current gains.
     Cascade,
+    /// The K gain proposals of a learned proposal network π(o, τ̄, w) (trained through F̂,
+    /// models/train/proposal.py), the current gains (when sent) and the nominal gains on F̂,
+    /// then [`SearchBudget::iterations`] rounds of N_r Gaussian perturbations of the best so
+    /// far plus N uniform samples (N may be 0), all on F̂: a local search from a learned start
+    /// instead of a random search over the whole box.
+    Proposal,
 }
 
 impl SearchMode {
-    pub const ALL: [SearchMode; 2] = [SearchMode::Full, SearchMode::Cascade];
+    pub const ALL: [SearchMode; 3] = [SearchMode::Full, SearchMode::Cascade, SearchMode::Proposal];
 
     /// The name used by command lines, JSON and GetModelInfo.
     pub fn name(self) -> &'static str {
         match self {
             SearchMode::Full => "full",
             SearchMode::Cascade => "cascade",
+            SearchMode::Proposal => "proposal",
         }
     }
 
@@ -61,11 +68,18 @@ impl SearchMode {
         Self::ALL.into_iter().find(|m| m.name() == s)
     }
 
+    /// The modes' names, comma-separated (for command-line errors).
+    pub fn names() -> String {
+        let names: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+        names.join(", ")
+    }
+
     /// The budget a server uses for this mode when a request names the mode and nothing else.
     pub fn default_budget(self) -> SearchBudget {
         match self {
             SearchMode::Full => SearchBudget::default(),
             SearchMode::Cascade => SearchBudget::CASCADE,
+            SearchMode::Proposal => SearchBudget::PROPOSAL,
         }
     }
 }
@@ -127,6 +141,19 @@ impl SearchBudget {
         confirm: 8,
     };
 
+    /// The proposal search's default budget (issue 14; chosen on validation states, see
+    /// server/taco-server/README.md "Search modes"): two rounds of 24 perturbations
+    /// (σ = 10 %) of the best so far, starting from the proposals and anchors; no uniform
+    /// samples.
+    pub const PROPOSAL: SearchBudget = SearchBudget {
+        uniform_samples: 0,
+        perturbations: 24,
+        iterations: 2,
+        perturbation_std: 0.1,
+        mode: SearchMode::Proposal,
+        confirm: 0,
+    };
+
     /// Candidates of the random search per vehicle (in Cascade mode: screened ones, without
     /// the anchors and the warm-start perturbations).
     pub fn candidates_per_vehicle(&self) -> usize {
@@ -135,10 +162,15 @@ impl SearchBudget {
 
     /// Rows per vehicle on (F̂_s, F̂); `warm`: the vehicle sent its current gains (Cascade:
     /// anchors are the nominal gains and, when warm, the current gains, whose N_r
-    /// perturbations are screened too).
-    pub fn rows_per_vehicle(&self, warm: bool) -> (usize, usize) {
+    /// perturbations are screened too); `proposals`: K, the proposal model's heads (Proposal
+    /// mode; its one row on π per vehicle is not counted here).
+    pub fn rows_per_vehicle(&self, warm: bool, proposals: usize) -> (usize, usize) {
         match self.mode {
             SearchMode::Full => (0, self.candidates_per_vehicle()),
+            SearchMode::Proposal => (
+                0,
+                proposals + 1 + usize::from(warm) + self.candidates_per_vehicle(),
+            ),
             SearchMode::Cascade => {
                 let anchors = 1 + usize::from(warm);
                 let perturbed = if warm { self.perturbations } else { 0 };
@@ -150,9 +182,10 @@ impl SearchBudget {
         }
     }
 
-    /// N ≥ 1, σ ∈ (0, 1], at most [`Self::MAX_CANDIDATES_PER_VEHICLE`] candidates.
+    /// N ≥ 1 (N ≥ 0 in Proposal mode), σ ∈ (0, 1], at most
+    /// [`Self::MAX_CANDIDATES_PER_VEHICLE`] candidates.
     pub fn validate(&self) -> Result<(), FieldError> {
-        if self.uniform_samples == 0 {
+        if self.uniform_samples == 0 && self.mode != SearchMode::Proposal {
             return Err(FieldError::new("uniform_samples", "must be >= 1"));
         }
         if !(self.perturbation_std.is_finite()
@@ -170,7 +203,7 @@ impl SearchBudget {
             .and_then(|r| r.checked_mul(self.iterations))
             .and_then(|r| r.checked_add(self.uniform_samples));
         match self.mode {
-            SearchMode::Full if self.confirm != 0 => {
+            SearchMode::Full | SearchMode::Proposal if self.confirm != 0 => {
                 return Err(FieldError::new(
                     "confirm",
                     format!(
@@ -338,9 +371,24 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.field, "confirm");
         // Cold (nominal only) and warm (current + nominal) vehicles.
-        assert_eq!(c.rows_per_vehicle(false), (256 + 1, 8 + 1));
-        assert_eq!(c.rows_per_vehicle(true), (256 + 2 + 64, 8 + 2));
-        assert_eq!(SearchBudget::default().rows_per_vehicle(true), (0, 1280));
+        assert_eq!(c.rows_per_vehicle(false, 4), (256 + 1, 8 + 1));
+        assert_eq!(c.rows_per_vehicle(true, 4), (256 + 2 + 64, 8 + 2));
+        assert_eq!(SearchBudget::default().rows_per_vehicle(true, 4), (0, 1280));
+        // Proposal: K heads + nominal (+ current), then N_r perturbations; N may be 0 there
+        // (and only there), and it confirms nothing.
+        let p = SearchBudget::PROPOSAL;
+        assert!(p.validate().is_ok());
+        assert_eq!(p.rows_per_vehicle(false, 4), (0, 4 + 1 + 2 * 24));
+        assert_eq!(p.rows_per_vehicle(true, 4), (0, 4 + 2 + 2 * 24));
+        let e = SearchBudget { confirm: 1, ..p }.validate().unwrap_err();
+        assert_eq!(e.field, "confirm");
+        let e = SearchBudget {
+            uniform_samples: 0,
+            ..SearchBudget::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "uniform_samples");
         for m in SearchMode::ALL {
             assert_eq!(SearchMode::from_name(m.name()), Some(m));
             assert_eq!(m.default_budget().mode, m);
