@@ -546,12 +546,13 @@ fn print_sitl(t: &SitlTelemetry) {
         at(t.link_lost_at_s),
     );
     println!(
-        "SITL: {} IMU and {} pose packets, {} motor packets (lockstep: {} late answers waited for, {} timeouts, simulation at most {:.1} ms behind the wall clock); CRTP {} up, {} down, {} lost to the cut; supervisor: {} arming requests dropped, {} emergency stops translated; {} late physics steps (max lag {:.1} ms); {}",
+        "SITL: {} IMU and {} pose packets, {} motor packets (lockstep: {} late answers waited for, {} timeouts, simulation {:.2} ms behind the wall clock on average, at most {:.1} ms); CRTP {} up, {} down, {} lost to the cut; supervisor: {} arming requests dropped, {} emergency stops translated; {} late physics steps (max lag {:.1} ms); {}",
         t.imu_sent,
         t.poses_sent,
         t.motor_packets,
         t.late_replies,
         t.reply_timeouts,
+        t.mean_behind_ms,
         t.max_behind_ms,
         t.to_firmware,
         t.to_client,

@@ -191,7 +191,7 @@ fn fly(
         );
     }
     eprintln!(
-        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s), real-time {}{}): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), lockstep: {} of {} answers late, {} timeouts, at most {:.1} ms behind, late control steps {}, load {}",
+        "[{name}] outcome {:?}, {wall_s:.1} s, tracking {:?}, loop {:?}\nevents {:?}\nSITL (started in {} attempt(s), real-time {}{}): max alt {:.2} m, max tilt {:.1}°, touchdown {:.2} m/s, crashed {}, motors off at {:?}, cut at {:?}, lost at {:?}, arming requests {}, {} late physics steps (max lag {:.1} ms), lockstep: {} of {} answers late, {} timeouts, {:.2} ms behind on average, at most {:.1} ms, late control steps {}, load {}",
         report.outcome,
         report.tracking_error,
         report.loop_stats,
@@ -214,6 +214,7 @@ fn fly(
         t.late_replies,
         t.imu_sent,
         t.reply_timeouts,
+        t.mean_behind_ms,
         t.max_behind_ms,
         report.overruns,
         load_average(),
@@ -362,15 +363,18 @@ fn sitl_flights_against_the_real_firmware() {
             f.sitl.reply_timeouts
         );
     }
-    // The estimator (Kalman filter on noise-free motion capture) is close to the truth.
+    // The estimator (Kalman filter on noise-free motion capture) is close to the truth. The
+    // bridge closes its loop on the estimate, so the estimate tracks a little better than the
+    // vehicle: by 0.45-0.84 cm with TACO's gains and 0-0.2 cm with the nominal ones in 15 runs
+    // (the estimate itself is 0.5-0.6 cm off the true position on average).
     assert!(
-        (true_taco.0 - e_taco.mean_m).abs() < 0.01,
+        (true_taco.0 - e_taco.mean_m).abs() < 0.015,
         "{true_taco:?} {e_taco:?}"
     );
-    // Under load the true errors of one pair of flights overlapped once in seven runs; the
-    // estimate-based comparison below is the strict one (as in e2e_sim).
+    // TACO tracks better, on the truth as on the estimate (true: 3.6-4.3 cm vs 5.8-7.6 cm in
+    // 15 runs, four of them beside three busy loops).
     assert!(
-        true_taco.0 < true_nominal.0 + 0.01,
+        true_taco.0 < true_nominal.0,
         "true error: TACO {true_taco:?} vs nominal {true_nominal:?}"
     );
     assert!(
@@ -417,7 +421,8 @@ fn sitl_flights_against_the_real_firmware() {
         .map(|p| p.tilt_rad.to_degrees())
         .fold(0.0, f64::max);
     eprintln!("tilt from 0.8 s after the cut to motors off: max {tilt_max:.1}°");
-    // 1.3°–3.8° in six runs; the bound leaves room for a loaded machine.
+    // 1.3°–3.8° in six runs before the timing fixes, 1.4°–2.1° in fifteen after; the bound
+    // leaves room for a loaded machine.
     assert!(tilt_max < 8.0, "{tilt_max}");
     // Then it fell: nothing onboard lands it.
     assert!(t.state.unwrap().pos_world_m[2].abs() < 1e-9);

@@ -259,6 +259,8 @@ pub struct SitlTelemetry {
     pub late_replies: u64,
     pub reply_timeouts: u64,
     pub max_behind_ms: f64,
+    /// The mean of how far behind, ms, over the steps since the stabilizer runs.
+    pub mean_behind_ms: f64,
     /// The firmware and the physics thread ran as real-time threads ([`SitlConfig::realtime`]
     /// and permitted); why not, where they did not.
     pub realtime: bool,
@@ -796,6 +798,7 @@ fn physics(
     // In lockstep, and the IMU packets sent since that the firmware has not answered yet.
     let mut lockstep = false;
     let mut owed: u64 = 0;
+    let mut behind_steps: u64 = 0;
     // A real-time thread's sleep ends on time (no timer slack): it spins only briefly, and
     // a spinning real-time thread would take the processor from everything else.
     let realtime = shared.tel().realtime;
@@ -861,9 +864,10 @@ fn physics(
             tel.late_replies += 1;
         }
         if running {
-            tel.max_behind_ms = tel
-                .max_behind_ms
-                .max(lead.saturating_sub(1) as f64 * IMU_PERIOD_S * 1e3);
+            let behind_ms = lead.saturating_sub(1) as f64 * IMU_PERIOD_S * 1e3;
+            tel.max_behind_ms = tel.max_behind_ms.max(behind_ms);
+            behind_steps += 1;
+            tel.mean_behind_ms += (behind_ms - tel.mean_behind_ms) / behind_steps as f64;
         }
         // The physics steps due, on the latest motor command; one IMU packet.
         let cmd = rotor_commands_rad_s(&cfg.params, pwm);
