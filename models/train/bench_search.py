@@ -247,6 +247,24 @@ class TorchProposal(TorchSearch):
         return best_g.numpy(), best_c.numpy(), best_j.numpy()
 
 
+def report(args, out: dict, key: str, title: str, rows_title: str, passes_title: str,
+           other_rows: str) -> dict:
+    """Prints the per-thread-count table of a cascade or proposal benchmark (`key`: the
+    latency summary, `other_rows`: the rows on the model beside F̂) and writes `--json`."""
+    print(f"| threads | {title} p50 / p99 / mean (ms) | {rows_title} | {passes_title} |")
+    print("|---|---|---|---|")
+    for r in out["results"]:
+        s_ = r[key]
+        print(f"| {r['threads']} | {s_['p50_ms']:.2f} / {s_['p99_ms']:.2f} / {s_['mean_ms']:.2f} "
+              f"| {r[other_rows]:.0f} + {r['full_rows_per_request']:.0f} "
+              f"| {r['forward_passes_per_request']:.0f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+            f.write("\n")
+    return out
+
+
 def proposal_main(args) -> dict:
     """`--mode proposal`: the torch proposal search on the metadata's proposal_model."""
     from .proposal import proposal_from_onnx
@@ -287,18 +305,8 @@ def proposal_main(args) -> dict:
     print(f"proposal N={n_uniform} N_r={n_perturb} iterations={iterations} σ={args.std}; "
           f"{v} vehicle(s); π {flops[0] / 1e3:.1f} kFLOP/row ({proposer.heads} heads), full "
           f"{flops[1] / 1e6:.3f} MFLOP/row\n")
-    print("| threads | torch proposal p50 / p99 / mean (ms) | π + full rows | passes on F̂ |")
-    print("|---|---|---|---|")
-    for r in results:
-        s_ = r["torch_proposal"]
-        print(f"| {r['threads']} | {s_['p50_ms']:.2f} / {s_['p99_ms']:.2f} / {s_['mean_ms']:.2f} "
-              f"| {r['proposal_rows_per_request']:.0f} + {r['full_rows_per_request']:.0f} "
-              f"| {r['forward_passes_per_request']:.0f} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
-            f.write("\n")
-    return out
+    return report(args, out, "torch_proposal", "torch proposal", "π + full rows", "passes on F̂",
+                  "proposal_rows_per_request")
 
 
 def bench_torch_cascade(search: TorchCascade, contexts, weights, current, requests: int,
@@ -366,18 +374,8 @@ def cascade_main(args) -> dict:
     print(f"cascade N={n_uniform} N_r={n_perturb} iterations={iterations} confirm={confirm}; "
           f"{v} vehicle(s); screen {flops[0] / 1e3:.1f} kFLOP/row, full {flops[1] / 1e6:.3f} "
           "MFLOP/row\n")
-    print("| threads | torch cascade p50 / p99 / mean (ms) | screen + full rows | passes |")
-    print("|---|---|---|---|")
-    for r in results:
-        s_ = r["torch_cascade"]
-        print(f"| {r['threads']} | {s_['p50_ms']:.2f} / {s_['p99_ms']:.2f} / {s_['mean_ms']:.2f} "
-              f"| {r['screen_rows_per_request']:.0f} + {r['full_rows_per_request']:.0f} "
-              f"| {r['forward_passes_per_request']:.0f} |")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
-            f.write("\n")
-    return out
+    return report(args, out, "torch_cascade", "torch cascade", "screen + full rows", "passes",
+                  "screen_rows_per_request")
 
 
 # --------------------------------------------------------------------------------------------
