@@ -172,6 +172,29 @@ def load_dataset(path: str, variant: str, verify_sha256: bool = True,
                    traj_kind=np.asarray(arrays["traj_kind.npy"][:m]))
 
 
+def concat(parts: list[Dataset]) -> Dataset:
+    """Several dataset folders as one training set (rows in the given order). The manifest is the
+    first part's, with the joined checksum and every part under `parts`; the parts must share the
+    gain bounds and the horizon settings (checked by `read_manifest` and here)."""
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0].manifest["config"]
+    for ds in parts[1:]:
+        cfg = ds.manifest["config"]
+        for key in ("gain_bounds", "horizon_steps", "dt_s", "lookahead_dt_s"):
+            if cfg.get(key) != first.get(key):
+                raise DatasetError(f"{ds.path}: config.{key} differs from {parts[0].path}'s")
+    manifest = {**parts[0].manifest,
+                "samples": sum(int(ds.manifest["samples"]) for ds in parts),
+                "checksum": "+".join(ds.manifest["checksum"] for ds in parts),
+                "parts": [dataset_info(ds) for ds in parts]}
+    return Dataset(path="+".join(ds.path for ds in parts), manifest=manifest,
+                   x=np.concatenate([ds.x for ds in parts]),
+                   measures=np.concatenate([ds.measures for ds in parts]),
+                   crashed=np.concatenate([ds.crashed for ds in parts]),
+                   traj_kind=np.concatenate([ds.traj_kind for ds in parts]))
+
+
 def crash_penalty(measures: np.ndarray, crashed: np.ndarray) -> np.ndarray:
     """Per-measure maximum over non-crashed samples: the target of every crashed sample."""
     if (~crashed).sum() == 0:
@@ -204,4 +227,6 @@ def dataset_info(ds: Dataset) -> dict:
         "checksum": ds.manifest["checksum"],
         "generator": ds.manifest.get("generator"),
         "generator_command": cmd,
+        **({"parts": ds.manifest["parts"]} if "parts" in ds.manifest else {}),
+        **({"policy": ds.manifest["policy"]} if ds.manifest.get("policy") else {}),
     }

@@ -41,7 +41,9 @@ from .model import (TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model,
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", choices=list(D.INPUT_LAYOUTS), required=True)
-    p.add_argument("--data", required=True, help="training dataset folder (taco-sim datagen)")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="training dataset folder(s) (taco-sim datagen / taco-dagger; several are "
+                        "concatenated in order)")
     p.add_argument("--val", required=True, help="held-out validation dataset folder")
     p.add_argument("--rank", help="ranking dataset folder (--gains-per-state > 1)")
     p.add_argument("--limit", type=int, help="use only the first LIMIT training samples")
@@ -61,10 +63,17 @@ def parse_args(argv=None):
                    help="wall-time budget of the training loop (LR schedule follows it)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bootstrap", action="store_true",
+                   help="train on a bootstrap resample of the training rows (drawn with --seed): "
+                        "ensemble members that differ in their data as well as their order")
+    p.add_argument("--export-name",
+                   help="file stem of the exported model (default: the model kind, e.g. full); "
+                        "the metadata's name stays the kind")
     p.add_argument("--out", help="export folder (models/); no export without it")
     p.add_argument("--run-dir", required=True, help="folder for checkpoint.pt and summary.json")
     p.add_argument("--resume", help="checkpoint.pt to start from (with --epochs 0: re-export)")
-    p.add_argument("--init-from", help="checkpoint.pt to fine-tune (warm start, module docs)")
+    p.add_argument("--init-from", help="checkpoint.pt or exported .onnx to fine-tune (warm start, "
+                                       "module docs)")
     p.add_argument("--extra-val", nargs="*", default=[],
                    help="further validation datasets, reported under extra_validation")
     p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
@@ -220,7 +229,14 @@ def main(argv=None) -> dict:
                                                 "models.train.train", *(argv or sys.argv[1:])])
     verify = not args.no_verify
     log(f"loading {args.data} ({args.model})")
-    train = D.load_dataset(args.data, args.model, verify, args.limit)
+    train = D.concat([D.load_dataset(p, args.model, verify, args.limit) for p in args.data])
+    if args.bootstrap:
+        pick = np.random.default_rng(args.seed).integers(0, train.samples, train.samples)
+        train = D.Dataset(path=train.path, manifest={**train.manifest, "bootstrap_seed": args.seed},
+                          x=train.x[pick], measures=train.measures[pick],
+                          crashed=train.crashed[pick], traj_kind=train.traj_kind[pick])
+        log(f"bootstrap resample of {train.samples} rows (seed {args.seed}), "
+            f"{len(np.unique(pick))} distinct")
     val = D.load_dataset(args.val, args.model, verify, args.val_limit)
     rank = D.load_dataset(args.rank, args.model, verify) if args.rank else None
     if val.manifest["checksum"] == train.manifest["checksum"]:
@@ -234,8 +250,13 @@ def main(argv=None) -> dict:
         raise SystemExit("--resume and --init-from exclude each other")
     warm_start = None
     if args.init_from:
-        init = torch.load(args.init_from, weights_only=False)
-        model = model_from_state_dict(init["state_dict"])
+        if args.init_from.endswith(".onnx"):  # an exported model: its exact tensors
+            from .grad import onnx_initializers, taco_mlp_from_state
+            model = taco_mlp_from_state(onnx_initializers(args.init_from))
+            init = {"steps": 0, "wall_time_s": 0.0}
+        else:
+            init = torch.load(args.init_from, weights_only=False)
+            model = model_from_state_dict(init["state_dict"])
         if model.d_in != train.x.shape[1]:
             raise SystemExit(f"--init-from: the model has {model.d_in} inputs, the data "
                              f"{train.x.shape[1]}")
@@ -334,7 +355,8 @@ def main(argv=None) -> dict:
 
 def export(args, model, train, val, validation, training) -> None:
     name = args.model
-    onnx_name = f"{name}.onnx"
+    stem = args.export_name or name
+    onnx_name = f"{stem}.onnx"
     onnx_path = os.path.join(args.out, onnx_name)
     os.makedirs(os.path.join(args.out, "plots"), exist_ok=True)
     log(f"exporting {onnx_path}")
@@ -368,17 +390,17 @@ def export(args, model, train, val, validation, training) -> None:
         "training": training,
     }
     assert len(meta["input_layout"]) == meta["input_dim"]
-    E.write_json(os.path.join(args.out, f"{name}.json"), meta)
+    E.write_json(os.path.join(args.out, f"{stem}.json"), meta)
     inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)
-    E.write_fixture(model, os.path.join(args.out, "fixtures", f"{name}_parity.json"),
+    E.write_fixture(model, os.path.join(args.out, "fixtures", f"{stem}_parity.json"),
                     onnx_name, inputs)
     title = {"full": "Full (g, o, τ̄)", "notraj": "No-Traj (g, o, pos_err)"}[name]
     plot_training_curve(training["history"], os.path.join(args.out, "plots",
-                                                          f"{name}_training.png"), title)
+                                                          f"{stem}_training.png"), title)
     penalty = np.array(list(training["crash_penalty"].values()), dtype=np.float32)
     w = np.asarray(args.cost_weights)
     plot_cost_scatter(E.torch_predict(model, val.x) @ w, D.targets(val, penalty) @ w,
-                      os.path.join(args.out, "plots", f"{name}_cost_scatter.png"),
+                      os.path.join(args.out, "plots", f"{stem}_cost_scatter.png"),
                       f"{title}: validation J")
     log("done")
 

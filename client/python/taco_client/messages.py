@@ -103,14 +103,22 @@ def search_budget(
     perturbation_std: float = 0.0,
     mode: str | None = None,
     confirm_candidates: int = 0,
+    selection: str | None = None,
 ) -> pb.SearchBudget:
     """A SearchBudget; zero fields take the server's defaults. ``mode``: None (the server's
-    default), "full", "cascade" or "proposal" (GetModelInfo's ``search_modes``)."""
+    default), "full", "cascade" or "proposal" (GetModelInfo's ``search_modes``). ``selection``:
+    None (the server's default rule), "argmin" or "pessimistic" (GetModelInfo's
+    ``selection_rules``; the reply's ``answer`` says which candidate answered)."""
     modes = {None: pb.SEARCH_MODE_UNSPECIFIED, "full": pb.SEARCH_MODE_FULL,
              "cascade": pb.SEARCH_MODE_CASCADE, "proposal": pb.SEARCH_MODE_PROPOSAL}
     if mode not in modes:
         raise ValueError(
             f"mode: expected one of None, 'full', 'cascade', 'proposal', got {mode!r}")
+    rules = {None: pb.SELECTION_RULE_UNSPECIFIED, "argmin": pb.SELECTION_RULE_ARGMIN,
+             "pessimistic": pb.SELECTION_RULE_PESSIMISTIC}
+    if selection not in rules:
+        raise ValueError(
+            f"selection: expected one of None, 'argmin', 'pessimistic', got {selection!r}")
     return pb.SearchBudget(
         uniform_samples=uniform_samples,
         perturbations=perturbations,
@@ -118,6 +126,7 @@ def search_budget(
         perturbation_std=perturbation_std,
         mode=modes[mode],
         confirm_candidates=confirm_candidates,
+        selection=rules[selection],
     )
 
 

@@ -84,6 +84,10 @@ def test_budget_mode_and_current_gains():
     assert search_budget(mode="proposal").mode == pb.SEARCH_MODE_PROPOSAL
     with pytest.raises(ValueError, match="mode"):
         search_budget(mode="fastest")
+    assert search_budget(selection="pessimistic").selection == pb.SELECTION_RULE_PESSIMISTIC
+    assert search_budget().selection == pb.SELECTION_RULE_UNSPECIFIED
+    with pytest.raises(ValueError, match="selection"):
+        search_budget(selection="safest")
     q = vehicle_query("cf1", state(), lookahead=[[0.0, 0.0, 0.0]] * 21,
                       current_gains=[6.5, 6.5, 15.0, 4.0, 4.0, 9.0, 544.0, 46.64])
     assert q.HasField("current_gains") and q.current_gains.k_r == 544.0

@@ -2,7 +2,7 @@
 //! parsers of the command line.
 
 use anyhow::Result;
-use taco_core::{BudgetRequest, Gains, SearchMode};
+use taco_core::{BudgetRequest, Gains, SearchMode, Selection};
 use taco_gain_loop::scheduler::SchedulerConfig;
 use taco_sim::dynamics::{Integrator, Model};
 
@@ -108,6 +108,14 @@ pub struct BudgetArgs {
     /// Cascade: screened candidates re-evaluated on the model.
     #[arg(long)]
     pub confirm: Option<usize>,
+    /// Selection rule: `argmin` (the search's minimum) or `pessimistic` (the search's answer,
+    /// the current and the nominal gains on the model's ensemble; needs a model with one).
+    #[arg(long, value_parser = parse_selection)]
+    pub selection: Option<Selection>,
+}
+
+fn parse_selection(s: &str) -> Result<Selection, String> {
+    Selection::from_name(s).ok_or_else(|| format!("`{s}`: expected one of {}", Selection::names()))
 }
 
 fn parse_search_mode(s: &str) -> Result<SearchMode, String> {
@@ -125,6 +133,7 @@ impl BudgetArgs {
             perturbation_std: None,
             mode: self.search_mode,
             confirm: self.confirm,
+            selection: self.selection,
         }
         .overrides()
     }

@@ -35,6 +35,8 @@ pub enum MetadataError {
     OnnxPath { detail: String },
     #[error("field `grad_onnx`: {detail}")]
     GradOnnxPath { detail: String },
+    #[error("field `ensemble`: {detail}")]
+    Ensemble { detail: String },
 }
 
 impl MetadataError {
@@ -51,6 +53,7 @@ impl MetadataError {
             Self::CostWeights { .. } => "default_cost_weights",
             Self::OnnxPath { .. } => "onnx",
             Self::GradOnnxPath { .. } => "grad_onnx",
+            Self::Ensemble { .. } => "ensemble",
         }
     }
 }

@@ -36,6 +36,9 @@ pub struct ModelMetadata {
     /// starts from its outputs (issue 14; see [`crate::proposal`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proposal_model: Option<String>,
+    /// Optional ensemble for the pessimistic selection rule (issue 13; taco-tuner `select`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<EnsembleSpec>,
     pub input_name: String,
     pub output_name: String,
     pub input_dim: usize,
@@ -59,6 +62,20 @@ pub struct ModelMetadata {
     pub training: serde_json::Value,
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The other members of a model's ensemble (this model is member 0) and the pessimistic rule's
+/// κ. Each member is a model metadata file of the same kind, input layout, outputs and gain
+/// bounds (checked when loaded), relative to this metadata file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnsembleSpec {
+    pub members: Vec<String>,
+    /// Standard deviations of the members' J a candidate pays (≥ 0).
+    pub kappa: f64,
+    /// How the members were trained (free text for GetModelInfo).
+    #[serde(default)]
+    pub description: String,
 }
 
 fn close(a: f64, b: f64) -> bool {
@@ -153,6 +170,18 @@ impl ModelMetadata {
             return Err(MetadataError::GradOnnxPath {
                 detail: "empty path".into(),
             });
+        }
+        if let Some(e) = &self.ensemble {
+            let bad = |detail: String| Err(MetadataError::Ensemble { detail });
+            if e.members.is_empty() {
+                return bad("no members (omit `ensemble` for a single model)".into());
+            }
+            if let Some(i) = e.members.iter().position(|m| m.trim().is_empty()) {
+                return bad(format!("members[{i}] is an empty path"));
+            }
+            if !(e.kappa.is_finite() && e.kappa >= 0.0) {
+                return bad(format!("kappa must be finite and >= 0, got {}", e.kappa));
+            }
         }
         if self.input_name != INPUT_NAME {
             return Err(mismatch(
@@ -280,6 +309,16 @@ impl ModelMetadata {
     pub fn proposal_model_path(&self, json_path: &Path) -> Option<PathBuf> {
         let dir = json_path.parent().unwrap_or(Path::new("."));
         self.proposal_model.as_ref().map(|g| dir.join(g))
+    }
+
+    /// The ensemble members' metadata files, resolved like [`ModelMetadata::onnx_path`]
+    /// (empty without an ensemble).
+    pub fn ensemble_paths(&self, json_path: &Path) -> Vec<PathBuf> {
+        let dir = json_path.parent().unwrap_or(Path::new("."));
+        self.ensemble
+            .iter()
+            .flat_map(|e| e.members.iter().map(|m| dir.join(m)))
+            .collect()
     }
 
     /// FLOPs of one forward row (2 per multiply-add of the dense layers), from the hidden

@@ -256,6 +256,50 @@ fn optional_grad_onnx() {
     );
 }
 
+#[test]
+fn optional_ensemble() {
+    let ok = |v: &Value| parse(v).unwrap().validate().unwrap();
+    let mut v = base("full");
+    v["ensemble"] = json!({"members": ["a.json", "sub/b.json"], "kappa": 1.5});
+    ok(&v);
+    let m = parse(&v).unwrap();
+    assert_eq!(
+        m.ensemble_paths(Path::new("models/full.json")),
+        vec![
+            PathBuf::from("models/a.json"),
+            PathBuf::from("models/sub/b.json")
+        ]
+    );
+    assert!(base("full").get("ensemble").is_none());
+    assert!(
+        parse(&base("full"))
+            .unwrap()
+            .ensemble_paths(Path::new("m.json"))
+            .is_empty()
+    );
+    for bad in [
+        json!({"members": [], "kappa": 1.0}),
+        json!({"members": [" "], "kappa": 1.0}),
+        json!({"members": ["a.json"], "kappa": -1.0}),
+    ] {
+        let e = refusal(|v| v["ensemble"] = bad.clone());
+        assert_field(&e, "ensemble");
+    }
+    // An unknown key or a missing κ is a JSON error naming the field.
+    for bad in [
+        json!({"members": ["a.json"], "kappa": 1.0, "kapa": 2.0}),
+        json!({"members": ["a.json"]}),
+    ] {
+        let mut v = base("full");
+        v["ensemble"] = bad;
+        let e = parse(&v).unwrap_err();
+        assert!(
+            matches!(&e, ModelError::Json { error, .. } if error.field.starts_with("ensemble")),
+            "{e}"
+        );
+    }
+}
+
 fn tmp_json(name: &str, v: &Value) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("taco-model-metadata");
     std::fs::create_dir_all(&dir).unwrap();

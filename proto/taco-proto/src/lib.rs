@@ -8,8 +8,8 @@
 
 use taco_core::error::finite;
 use taco_core::{
-    BudgetRequest, FieldError, Gains, LOOKAHEAD_POINTS, Lookahead, Observation, SearchBudget,
-    SearchMode, VehicleQuery,
+    Answer, BudgetRequest, FieldError, Gains, LOOKAHEAD_POINTS, Lookahead, Observation,
+    SearchBudget, SearchMode, Selection, VehicleQuery,
 };
 use taco_sim::datagen::query_lookahead;
 use taco_sim::traj::PiecewisePolynomial;
@@ -443,6 +443,7 @@ pub fn budget_request_to_pb(b: &BudgetRequest) -> pb::SearchBudget {
         perturbation_std,
         mode,
         confirm,
+        selection,
     } = *b;
     let count = |v: Option<usize>| v.map_or(0, |v| u32::try_from(v).unwrap_or(u32::MAX));
     pb::SearchBudget {
@@ -452,6 +453,46 @@ pub fn budget_request_to_pb(b: &BudgetRequest) -> pb::SearchBudget {
         perturbation_std: perturbation_std.unwrap_or(0.0),
         mode: mode.map_or(pb::SearchMode::Unspecified, search_mode_to_pb) as i32,
         confirm_candidates: count(confirm),
+        selection: selection.map_or(pb::SelectionRule::Unspecified, selection_to_pb) as i32,
+    }
+}
+
+/// Domain selection rule → wire.
+pub fn selection_to_pb(s: Selection) -> pb::SelectionRule {
+    match s {
+        Selection::Argmin => pb::SelectionRule::Argmin,
+        Selection::Pessimistic => pb::SelectionRule::Pessimistic,
+    }
+}
+
+/// Wire selection rule → domain (`None`: unspecified, the server's default).
+pub fn selection_from_pb(v: i32, field: &str) -> Result<Option<Selection>> {
+    match pb::SelectionRule::try_from(v) {
+        Ok(pb::SelectionRule::Unspecified) => Ok(None),
+        Ok(pb::SelectionRule::Argmin) => Ok(Some(Selection::Argmin)),
+        Ok(pb::SelectionRule::Pessimistic) => Ok(Some(Selection::Pessimistic)),
+        Err(_) => Err(FieldError::new(
+            field,
+            format!("unknown selection rule {v} (1 = argmin, 2 = pessimistic)"),
+        )),
+    }
+}
+
+/// Domain answer → wire.
+pub fn answer_to_pb(a: Answer) -> pb::Answer {
+    match a {
+        Answer::Search => pb::Answer::Search,
+        Answer::CurrentGains => pb::Answer::CurrentGains,
+        Answer::NominalGains => pb::Answer::NominalGains,
+    }
+}
+
+/// Wire answer → domain (clients reading replies; unspecified: an old server, the search).
+pub fn answer_from_pb(v: i32) -> Answer {
+    match pb::Answer::try_from(v) {
+        Ok(pb::Answer::CurrentGains) => Answer::CurrentGains,
+        Ok(pb::Answer::NominalGains) => Answer::NominalGains,
+        _ => Answer::Search,
     }
 }
 
@@ -487,6 +528,7 @@ pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest> {
         perturbation_std,
         mode,
         confirm_candidates,
+        selection,
     }) = b
     else {
         return Ok(BudgetRequest::default());
@@ -500,6 +542,7 @@ pub fn budget_from_pb(b: Option<pb::SearchBudget>) -> Result<BudgetRequest> {
         perturbation_std: (perturbation_std != 0.0).then_some(perturbation_std),
         mode: search_mode_from_pb(mode, "budget.mode")?,
         confirm: count(confirm_candidates),
+        selection: selection_from_pb(selection, "budget.selection")?,
     })
 }
 
@@ -513,6 +556,7 @@ pub fn budget_to_pb(b: &SearchBudget) -> pb::SearchBudget {
         perturbation_std: b.perturbation_std,
         mode: search_mode_to_pb(b.mode) as i32,
         confirm_candidates: sat(b.confirm),
+        selection: selection_to_pb(b.selection) as i32,
     }
 }
 
@@ -722,6 +766,7 @@ mod tests {
                 perturbation_std: None,
                 mode: None,
                 confirm: None,
+                selection: None,
             }
         );
         let d = SearchBudget::default();
@@ -739,6 +784,21 @@ mod tests {
         }))
         .unwrap_err();
         assert_eq!(err.field, "budget.mode");
+        let err = budget_from_pb(Some(pb::SearchBudget {
+            selection: 9,
+            ..Default::default()
+        }))
+        .unwrap_err();
+        assert_eq!(err.field, "budget.selection");
+        for r in Selection::ALL {
+            assert_eq!(
+                selection_from_pb(selection_to_pb(r) as i32, "s").unwrap(),
+                Some(r)
+            );
+        }
+        for a in [Answer::Search, Answer::CurrentGains, Answer::NominalGains] {
+            assert_eq!(answer_from_pb(answer_to_pb(a) as i32), a);
+        }
     }
 
     #[test]
@@ -749,6 +809,10 @@ mod tests {
             BudgetRequest::exactly(SearchBudget::CASCADE),
             BudgetRequest {
                 mode: Some(SearchMode::Cascade),
+                ..Default::default()
+            },
+            BudgetRequest {
+                selection: Some(Selection::Pessimistic),
                 ..Default::default()
             },
             BudgetRequest {

@@ -291,6 +291,11 @@ fn run_optimize(
     cost.update(rows, started.elapsed());
     for (r, (reply, arrived, _permit)) in results.into_iter().zip(rest) {
         let queued = started.saturating_duration_since(arrived);
+        if let Ok(o) = &r {
+            for c in &o.choices {
+                crate::metrics::answer(c.selection.name(), c.answer.name());
+            }
+        }
         drop(reply.send(r.map(|o| (o, queued))));
     }
 }

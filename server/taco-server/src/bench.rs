@@ -13,7 +13,9 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use taco_core::{BudgetRequest, Gains, Observation, SearchBudget, SearchMode, VehicleQuery};
+use taco_core::{
+    BudgetRequest, Gains, Observation, SearchBudget, SearchMode, Selection, VehicleQuery,
+};
 use taco_sim::datagen::query_lookahead;
 use taco_sim::traj::{MinSnap, Trajectory, WaypointSampler};
 use taco_tuner::adapt::{AdaptConfig, flat_attitude};
@@ -287,6 +289,7 @@ pub fn run(
         perturbation_std: 0.05,
         mode: SearchMode::Full,
         confirm: 0,
+        selection: Selection::Argmin,
     };
     progress("warm-start queries (the paper's search 0.5 s earlier)");
     let qs = warm_queries(engine, quality_queries, 7)?;

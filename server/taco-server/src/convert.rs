@@ -8,14 +8,14 @@ use std::time::Duration;
 use taco_core::error::finite;
 use taco_core::{FieldError, GAIN_NAMES};
 use taco_proto::{
-    budget_from_pb, budget_to_pb, gains_from_pb, gains_to_pb, measures_to_pb, observation_from_pb,
-    pb, polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb, search_mode_to_pb,
-    vehicle_query_from_pb, weights_from_pb, weights_to_pb,
+    answer_to_pb, budget_from_pb, budget_to_pb, gains_from_pb, gains_to_pb, measures_to_pb,
+    observation_from_pb, pb, polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb,
+    search_mode_to_pb, selection_to_pb, vehicle_query_from_pb, weights_from_pb, weights_to_pb,
 };
 use taco_tuner::adapt::AdaptConfig;
 use taco_tuner::api::{
     AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, SearchModeInfo, Work,
+    PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
 };
 
 /// Validates and converts an OptimizeGains request (the vehicle count is checked before any
@@ -70,6 +70,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         rows_evaluated,
         screen_rows_evaluated,
         proposal_rows_evaluated,
+        ensemble_rows_evaluated,
         predictor_mflops,
         coalesced_requests,
     } = *w;
@@ -81,6 +82,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         coalesced_requests: u32::try_from(coalesced_requests).unwrap_or(u32::MAX),
         screen_rows_evaluated: screen_rows_evaluated as u64,
         proposal_rows_evaluated: proposal_rows_evaluated as u64,
+        ensemble_rows_evaluated: ensemble_rows_evaluated as u64,
         predictor_mflops,
     }
 }
@@ -91,12 +93,19 @@ fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
         gains,
         predicted,
         cost,
+        selection,
+        answer,
+        ensemble,
     } = c;
     pb::GainChoice {
         vehicle_id,
         gains: Some(gains_to_pb(&gains)),
         predicted: Some(measures_to_pb(&predicted)),
         predicted_cost: cost,
+        selection: selection_to_pb(selection) as i32,
+        answer: answer_to_pb(answer) as i32,
+        ensemble_cost_mean: ensemble.map(|e| e.0),
+        ensemble_cost_std: ensemble.map(|e| e.1),
     }
 }
 
@@ -269,6 +278,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         limits,
         supports_adaptation,
         search_modes,
+        selection_rules,
     } = info;
     pb::ModelInfo {
         name: name.clone(),
@@ -295,6 +305,25 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         supports_adaptation: *supports_adaptation,
         max_trajectory_pieces: u32::try_from(limits.max_trajectory_pieces).unwrap_or(u32::MAX),
         search_modes: search_modes.iter().map(search_mode_info_to_pb).collect(),
+        selection_rules: selection_rules.iter().map(selection_info_to_pb).collect(),
+    }
+}
+
+fn selection_info_to_pb(r: &SelectionInfo) -> pb::SelectionRuleInfo {
+    let SelectionInfo {
+        rule,
+        description,
+        ensemble_members,
+        kappa,
+        ensemble,
+    } = r;
+    pb::SelectionRuleInfo {
+        rule: selection_to_pb(*rule) as i32,
+        name: rule.name().into(),
+        description: description.clone(),
+        ensemble_members: u32::try_from(*ensemble_members).unwrap_or(u32::MAX),
+        kappa: *kappa,
+        ensemble: ensemble.clone(),
     }
 }
 

@@ -6,16 +6,17 @@ use std::time::{Duration, Instant};
 
 use taco_core::{
     BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES,
-    SearchBudget, SearchMode, VehicleQuery,
+    SearchBudget, SearchMode, Selection, VehicleQuery,
 };
 use taco_model::{ModelError, Predictor, PredictorConfig, Proposer};
 use taco_sim::datagen::query_lookahead;
 use taco_tuner::adapt::{AdaptError, AdaptProblem};
+use taco_tuner::select::{PessimisticRule, Selected};
 use taco_tuner::{BatchPredictor, GainProposer, Query, RngStream, SearchError};
 
 pub use taco_tuner::api::{
     AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, SearchModeInfo, Work,
+    PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
 };
 
 use crate::error::ServerError;
@@ -40,10 +41,21 @@ pub struct PreparedOptimize {
     /// Candidate rows per refinement round (vehicles × (N + N_r), plus the anchors and the
     /// warm-start perturbations in a cascade's first round).
     round_rows: usize,
-    /// Rows of the whole search on (F̂_s, F̂).
-    rows: (usize, usize),
-    /// Rows on the proposal network π (Proposal: one per vehicle).
-    proposal_rows: usize,
+    /// Rows of the whole search (and the selection) on every network.
+    rows: Rows,
+}
+
+/// Rows evaluated on each network.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Rows {
+    /// The screening predictor F̂_s (Cascade).
+    screen: usize,
+    /// F̂.
+    full: usize,
+    /// The proposal network π (Proposal: one per vehicle).
+    proposal: usize,
+    /// The ensemble members other than F̂ (pessimistic selection).
+    ensemble: usize,
 }
 
 impl PreparedOptimize {
@@ -55,9 +67,15 @@ impl PreparedOptimize {
         self.round_rows
     }
 
-    /// Predictor rows of the whole search (all rounds, every network).
+    /// Predictor rows of the whole search (all rounds, every network, the selection).
     pub fn total_rows(&self) -> usize {
-        self.rows.0 + self.rows.1 + self.proposal_rows
+        let Rows {
+            screen,
+            full,
+            proposal,
+            ensemble,
+        } = self.rows;
+        screen + full + proposal + ensemble
     }
 
     /// The resolved budget.
@@ -78,6 +96,12 @@ pub struct Engine {
     flops_per_row: (f64, f64),
     /// FLOPs per row of π (0 without a proposal model).
     proposal_flops: f64,
+    /// The ensemble members other than F̂ (pessimistic selection; empty without an ensemble).
+    ensemble: Vec<ModelPredictor>,
+    /// The pessimistic rule's settings (κ from the model metadata).
+    rule: PessimisticRule,
+    /// FLOPs of one row on every member other than F̂ together.
+    ensemble_flops: f64,
     /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
     gradient: Option<GradModel>,
     kind: ModelKind,
@@ -115,25 +139,70 @@ fn check_gain_bounds(
     Ok(())
 }
 
-/// MFLOPs per vehicle that sends its current gains, at budget `b`, with `heads` proposals and
-/// the FLOPs per row of (F̂_s, F̂) and π.
-fn mflops_of(b: &SearchBudget, heads: usize, flops_per_row: (f64, f64), proposal: f64) -> f64 {
-    let (s, f) = b.rows_per_vehicle(true, heads);
-    let pi = if b.mode == SearchMode::Proposal {
-        proposal
-    } else {
-        0.0
-    };
-    (s as f64 * flops_per_row.0 + f as f64 * flops_per_row.1 + pi) / 1e6
+/// The FLOPs per row of each network.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Flops {
+    /// (F̂_s, F̂).
+    per_row: (f64, f64),
+    /// π.
+    proposal: f64,
+    /// Every ensemble member other than F̂ together.
+    ensemble: f64,
+    /// Ensemble members, F̂ included (1 without an ensemble).
+    members: usize,
+}
+
+/// Rows on each network for one vehicle (`warm`: it sends its current gains) at budget `b`
+/// with `heads` proposals and `members` ensemble members (F̂ included).
+fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize) -> Rows {
+    let (screen, mut full) = b.rows_per_vehicle(warm, heads);
+    let mut ensemble = 0;
+    if b.selection == Selection::Pessimistic {
+        let n = taco_tuner::select::pessimistic_rows(warm, 1);
+        full += n;
+        ensemble = n * members.saturating_sub(1);
+    }
+    Rows {
+        screen,
+        full,
+        proposal: usize::from(b.mode == SearchMode::Proposal),
+        ensemble,
+    }
+}
+
+impl Flops {
+    fn mflops(&self, r: &Rows) -> f64 {
+        let per_member = if self.members > 1 {
+            self.ensemble / (self.members - 1) as f64
+        } else {
+            0.0
+        };
+        (r.screen as f64 * self.per_row.0
+            + r.full as f64 * self.per_row.1
+            + r.proposal as f64 * self.proposal
+            + r.ensemble as f64 * per_member)
+            / 1e6
+    }
+}
+
+/// MFLOPs per vehicle that sends its current gains, at budget `b`, with `heads` proposals.
+fn mflops_of(b: &SearchBudget, heads: usize, flops: &Flops) -> f64 {
+    flops.mflops(&rows_of(b, true, heads, flops.members))
 }
 
 /// A screening model must take the same inputs, give the same outputs and share the bounds.
 fn check_screen(full: &Predictor, screen: &Predictor) -> Result<(), ServerError> {
-    let (f, s) = (full.metadata(), screen.metadata());
-    let bad = |what: &str| {
+    check_like(full, screen, "screening model")
+}
+
+/// `other` (a screening model or an ensemble member, `what`) takes the same inputs, gives the
+/// same outputs and shares the bounds of `full`.
+fn check_like(full: &Predictor, other: &Predictor, what: &str) -> Result<(), ServerError> {
+    let (f, s) = (full.metadata(), other.metadata());
+    let bad = |field: &str| {
         Err(ServerError::Internal(format!(
-            "screening model {}: its {what} differs from the model's",
-            screen.json_path().display()
+            "{what} {}: its {field} differs from the model's",
+            other.json_path().display()
         )))
     };
     if s.input_layout != f.input_layout {
@@ -148,13 +217,33 @@ fn check_screen(full: &Predictor, screen: &Predictor) -> Result<(), ServerError>
     Ok(())
 }
 
+/// A vehicle's answer in the service's terms.
+fn gain_choice(id: &str, c: Selected) -> GainChoice {
+    let Selected {
+        gains,
+        predicted,
+        cost,
+        selection,
+        answer,
+        ensemble,
+    } = c;
+    GainChoice {
+        vehicle_id: id.to_owned(),
+        gains: Gains::from_array(gains),
+        predicted,
+        cost,
+        selection,
+        answer,
+        ensemble,
+    }
+}
+
 fn search_error(e: SearchError<ModelError>) -> ServerError {
     match e {
         SearchError::InvalidArgument(FieldError { field, msg }) => match field.as_str() {
             "budget" => ServerError::invalid(field, msg),
-            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" | "mode" => {
-                ServerError::invalid(format!("budget.{field}"), msg)
-            }
+            "uniform_samples" | "perturbations" | "iterations" | "perturbation_std" | "mode"
+            | "selection" => ServerError::invalid(format!("budget.{field}"), msg),
             "confirm" => ServerError::invalid("budget.confirm_candidates", msg),
             f if f.starts_with("vehicles[") => ServerError::invalid(field, msg),
             _ => ServerError::Internal(format!("search: `{field}`: {msg}")),
@@ -205,6 +294,36 @@ impl Engine {
             Some(path) => Some(Proposer::load_for(&path, &predictor, predictor.config())?),
             None => None,
         };
+        let mut ensemble = Vec::new();
+        for path in predictor.metadata().ensemble_paths(predictor.json_path()) {
+            let m = Predictor::load_with(&path, predictor.config().clone())?;
+            check_like(&predictor, &m, "ensemble member")?;
+            ensemble.push(m);
+        }
+        let (kappa, ensemble_desc) = match &predictor.metadata().ensemble {
+            Some(e) => (
+                e.kappa,
+                format!(
+                    "{} + {}{}",
+                    predictor
+                        .json_path()
+                        .file_name()
+                        .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+                    e.members.join(" + "),
+                    if e.description.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({})", e.description)
+                    }
+                ),
+            ),
+            None => (0.0, String::new()),
+        };
+        let ensemble_flops: f64 = ensemble
+            .iter()
+            .map(|m| m.metadata().flops_per_row().unwrap_or(0.0))
+            .sum();
+        let ensemble: Vec<ModelPredictor> = ensemble.into_iter().map(ModelPredictor::new).collect();
         let heads = proposer.as_ref().map_or(0, Proposer::heads);
         let proposal_flops = proposer
             .as_ref()
@@ -263,15 +382,30 @@ impl Engine {
                 "proposal needs a proposal model (proposal_model in the model metadata)",
             )));
         }
+        if default_budget.selection == Selection::Pessimistic && ensemble.is_empty() {
+            return Err(config_error(FieldError::new(
+                "selection",
+                "pessimistic needs an ensemble (ensemble in the model metadata)",
+            )));
+        }
         let bounds = predictor.gain_bounds();
         let default_weights = predictor.default_weights();
         let meta = predictor.metadata();
-        let mflops = |b: &SearchBudget| mflops_of(b, heads, flops_per_row, proposal_flops);
+        let flops = Flops {
+            per_row: flops_per_row,
+            proposal: proposal_flops,
+            ensemble: ensemble_flops,
+            members: 1 + ensemble.len(),
+        };
+        let mflops = |b: &SearchBudget| mflops_of(b, heads, &flops);
         let budget_of = |m: SearchMode| {
             if m == mode {
                 default_budget
             } else {
-                m.default_budget()
+                SearchBudget {
+                    selection: default_budget.selection,
+                    ..m.default_budget()
+                }
             }
         };
         let mut search_modes = vec![SearchModeInfo {
@@ -310,6 +444,26 @@ impl Engine {
                 proposal_model: name,
             });
         }
+        let mut selection_rules = vec![SelectionInfo {
+            rule: Selection::Argmin,
+            description: "the search's minimum of F̂'s predicted cost (the paper's rule)".into(),
+            ensemble_members: 1,
+            kappa: 0.0,
+            ensemble: String::new(),
+        }];
+        if !ensemble.is_empty() {
+            selection_rules.push(SelectionInfo {
+                rule: Selection::Pessimistic,
+                description: "the search's answer, the current gains (when sent) and the \
+                              nominal gains scored on every ensemble member; the lowest mean + \
+                              κ·std of the members' J answers (a safe candidate wins where the \
+                              members disagree on the search's answer)"
+                    .into(),
+                ensemble_members: 1 + ensemble.len(),
+                kappa,
+                ensemble: ensemble_desc,
+            });
+        }
         let info = ModelInfo {
             name: meta.name.clone(),
             version: model_version(meta),
@@ -326,6 +480,7 @@ impl Engine {
             limits: config.limits,
             supports_adaptation: gradient.is_some(),
             search_modes,
+            selection_rules,
         };
         Ok(Self {
             predictor,
@@ -333,6 +488,9 @@ impl Engine {
             proposer,
             flops_per_row,
             proposal_flops,
+            ensemble,
+            rule: PessimisticRule { kappa },
+            ensemble_flops,
             gradient,
             kind,
             bounds,
@@ -359,7 +517,16 @@ impl Engine {
 
     /// MFLOPs per vehicle that sends its current gains at budget `b` (every network).
     pub fn mflops_per_vehicle(&self, b: &SearchBudget) -> f64 {
-        mflops_of(b, self.heads(), self.flops_per_row, self.proposal_flops)
+        mflops_of(b, self.heads(), &self.flops())
+    }
+
+    fn flops(&self) -> Flops {
+        Flops {
+            per_row: self.flops_per_row,
+            proposal: self.proposal_flops,
+            ensemble: self.ensemble_flops,
+            members: 1 + self.ensemble.len(),
+        }
     }
 
     pub fn limits(&self) -> &Limits {
@@ -407,6 +574,16 @@ impl Engine {
                 ),
             ));
         }
+        if cfg.selection == Selection::Pessimistic && self.ensemble.is_empty() {
+            return Err(ServerError::invalid(
+                "budget.selection",
+                format!(
+                    "the model `{}` has no ensemble for the pessimistic rule (ensemble in its \
+                     metadata); use SELECTION_RULE_ARGMIN",
+                    self.info.name
+                ),
+            ));
+        }
         let heads = self.heads();
         // The largest round: the first one of a cascade (anchors + warm start + N) or of a
         // proposal search (anchors + K + N), or a refinement round (N + N_r).
@@ -433,8 +610,8 @@ impl Engine {
         }
         let seed = seed.unwrap_or(0);
         let round_rows = vehicles.len() * per_round;
-        let vehicles_len = vehicles.len();
-        let mut rows = (0, 0);
+        let members = 1 + self.ensemble.len();
+        let mut rows = Rows::default();
         let queries = vehicles
             .iter()
             .enumerate()
@@ -443,8 +620,13 @@ impl Engine {
                 if let Some(g) = &current {
                     check_gain_bounds(&self.bounds, g, &format!("vehicles[{i}].current_gains"))?;
                 }
-                let (s, f) = cfg.rows_per_vehicle(current.is_some(), heads);
-                rows = (rows.0 + s, rows.1 + f);
+                let r = rows_of(&cfg, current.is_some(), heads, members);
+                rows = Rows {
+                    screen: rows.screen + r.screen,
+                    full: rows.full + r.full,
+                    proposal: rows.proposal + r.proposal,
+                    ensemble: rows.ensemble + r.ensemble,
+                };
                 Ok(Query {
                     context: self.context(v),
                     weights: v.weights.unwrap_or(self.default_weights),
@@ -459,11 +641,6 @@ impl Engine {
             cfg,
             round_rows,
             rows,
-            proposal_rows: if cfg.mode == SearchMode::Proposal {
-                vehicles_len
-            } else {
-                0
-            },
         })
     }
 
@@ -472,8 +649,36 @@ impl Engine {
         self.proposer.as_ref().map_or(0, GainProposer::heads)
     }
 
-    /// The search of `cfg`'s mode over `queries`.
+    /// The search of `cfg`'s mode over `queries`, then `cfg`'s selection rule. The stats count
+    /// the selection's rows too (`rows_evaluated` on F̂; the other members' rows are returned
+    /// apart).
     fn run_search(
+        &mut self,
+        queries: &[Query],
+        cfg: &SearchBudget,
+    ) -> Result<(Vec<Selected>, taco_tuner::SearchStats, usize), SearchError<ModelError>> {
+        let (choices, mut stats) = self.search_only(queries, cfg)?;
+        match cfg.selection {
+            Selection::Argmin => Ok((choices.iter().map(Selected::argmin).collect(), stats, 0)),
+            Selection::Pessimistic => {
+                let (selected, rows) = taco_tuner::select::pessimistic(
+                    &mut self.predictor,
+                    &mut self.ensemble,
+                    &self.bounds,
+                    queries,
+                    &choices,
+                    &self.rule,
+                )?;
+                let on_full = rows / (1 + self.ensemble.len());
+                stats.rows_evaluated += on_full;
+                stats.forward_passes += 1 + self.ensemble.len();
+                Ok((selected, stats, rows - on_full))
+            }
+        }
+    }
+
+    /// The search of `cfg`'s mode over `queries`.
+    fn search_only(
         &mut self,
         queries: &[Query],
         cfg: &SearchBudget,
@@ -505,25 +710,16 @@ impl Engine {
         }
     }
 
-    /// The work counters of rows (F̂_s, F̂) and `proposal_rows` rows of π.
-    fn work(
-        &self,
-        compute: Duration,
-        passes: usize,
-        rows: (usize, usize),
-        proposal_rows: usize,
-        shared: usize,
-    ) -> Work {
+    /// The work counters of `rows`.
+    fn work(&self, compute: Duration, passes: usize, rows: Rows, shared: usize) -> Work {
         Work {
             compute,
             forward_passes: passes,
-            rows_evaluated: rows.1,
-            screen_rows_evaluated: rows.0,
-            proposal_rows_evaluated: proposal_rows,
-            predictor_mflops: (rows.0 as f64 * self.flops_per_row.0
-                + rows.1 as f64 * self.flops_per_row.1
-                + proposal_rows as f64 * self.proposal_flops)
-                / 1e6,
+            rows_evaluated: rows.full,
+            screen_rows_evaluated: rows.screen,
+            proposal_rows_evaluated: rows.proposal,
+            ensemble_rows_evaluated: rows.ensemble,
+            predictor_mflops: self.flops().mflops(&rows),
             coalesced_requests: shared,
         }
     }
@@ -567,7 +763,7 @@ impl Engine {
                 .flat_map(|&i| reqs[i].queries.iter().cloned())
                 .collect();
             match self.run_search(&queries, &cfg) {
-                Ok((choices, stats)) if choices.len() == queries.len() => {
+                Ok((choices, stats, _)) if choices.len() == queries.len() => {
                     let compute = start.elapsed();
                     let mut choices = choices.into_iter();
                     for &i in &members {
@@ -576,26 +772,15 @@ impl Engine {
                             .ids
                             .iter()
                             .zip(choices.by_ref())
-                            .map(|(id, c)| GainChoice {
-                                vehicle_id: id.clone(),
-                                gains: Gains::from_array(c.gains),
-                                predicted: c.predicted,
-                                cost: c.cost,
-                            })
+                            .map(|(id, c)| gain_choice(id, c))
                             .collect();
                         out[i] = Some(Ok(OptimizeOutcome {
-                            work: self.work(
-                                compute,
-                                stats.forward_passes,
-                                r.rows,
-                                r.proposal_rows,
-                                members.len(),
-                            ),
+                            work: self.work(compute, stats.forward_passes, r.rows, members.len()),
                             choices: mine,
                         }));
                     }
                 }
-                Ok((choices, _)) => {
+                Ok((choices, _, _)) => {
                     let msg = format!(
                         "search returned {} choices for {} vehicles",
                         choices.len(),
@@ -622,7 +807,8 @@ impl Engine {
 
     fn search_alone(&mut self, r: &PreparedOptimize) -> Result<OptimizeOutcome, ServerError> {
         let start = Instant::now();
-        let (choices, stats) = self.run_search(&r.queries, &r.cfg).map_err(search_error)?;
+        let (choices, stats, ensemble_rows) =
+            self.run_search(&r.queries, &r.cfg).map_err(search_error)?;
         if choices.len() != r.ids.len() {
             return Err(ServerError::Internal(format!(
                 "search returned {} choices for {} vehicles",
@@ -635,18 +821,17 @@ impl Engine {
                 .ids
                 .iter()
                 .zip(choices)
-                .map(|(id, c)| GainChoice {
-                    vehicle_id: id.clone(),
-                    gains: Gains::from_array(c.gains),
-                    predicted: c.predicted,
-                    cost: c.cost,
-                })
+                .map(|(id, c)| gain_choice(id, c))
                 .collect(),
             work: self.work(
                 start.elapsed(),
                 stats.forward_passes,
-                (stats.screen_rows_evaluated, stats.rows_evaluated),
-                stats.proposal_rows_evaluated,
+                Rows {
+                    screen: stats.screen_rows_evaluated,
+                    full: stats.rows_evaluated,
+                    proposal: stats.proposal_rows_evaluated,
+                    ensemble: ensemble_rows,
+                },
                 1,
             ),
         })
@@ -726,12 +911,12 @@ impl Engine {
             let out = self.predict(vec![PredictionRow { gains, query }])?;
             let predicted = out.measures[0];
             (
-                GainChoice {
-                    vehicle_id: String::new(),
+                GainChoice::given(
+                    String::new(),
                     gains,
                     predicted,
-                    cost: taco_core::cost(&weights, &predicted),
-                },
+                    taco_core::cost(&weights, &predicted),
+                ),
                 out.work,
             )
         };
@@ -794,8 +979,10 @@ impl Engine {
             work: self.work(
                 start.elapsed(),
                 self.predictor.passes_for(rows.len()),
-                (0, rows.len()),
-                0,
+                Rows {
+                    full: rows.len(),
+                    ..Rows::default()
+                },
                 1,
             ),
         })
@@ -808,6 +995,7 @@ mod tests {
 
     use taco_core::{BudgetRequest, LOOKAHEAD_POINTS, Observation, cost};
     use taco_tuner::adapt::AdaptConfig;
+    use taco_tuner::select::nominal_in;
 
     use super::*;
 
@@ -824,6 +1012,17 @@ mod tests {
                  scripts/test, which sets ORT_DYLIB_PATH)"
             )
         })
+    }
+
+    /// An engine of the fixture `name` whose server default budget is `default_budget`.
+    fn engine_with(name: &str, default_budget: BudgetRequest) -> Engine {
+        engine(
+            name,
+            EngineConfig {
+                default_budget,
+                ..EngineConfig::default()
+            },
+        )
     }
 
     fn small() -> EngineConfig {
@@ -909,14 +1108,11 @@ mod tests {
     fn a_model_with_a_screen_serves_both_modes() {
         let e = engine("tiny_cascade.json", EngineConfig::default());
         assert_eq!(e.info().default_budget, SearchBudget::default());
-        let mut e = engine(
+        let mut e = engine_with(
             "tiny_cascade.json",
-            EngineConfig {
-                default_budget: BudgetRequest {
-                    mode: Some(SearchMode::Cascade),
-                    ..BudgetRequest::default()
-                },
-                ..EngineConfig::default()
+            BudgetRequest {
+                mode: Some(SearchMode::Cascade),
+                ..BudgetRequest::default()
             },
         );
         let info = e.info().clone();
@@ -1024,14 +1220,11 @@ mod tests {
 
     #[test]
     fn a_model_with_a_proposal_serves_the_proposal_mode() {
-        let mut e = engine(
+        let mut e = engine_with(
             "tiny_cascade.json",
-            EngineConfig {
-                default_budget: BudgetRequest {
-                    mode: Some(SearchMode::Proposal),
-                    ..BudgetRequest::default()
-                },
-                ..EngineConfig::default()
+            BudgetRequest {
+                mode: Some(SearchMode::Proposal),
+                ..BudgetRequest::default()
             },
         );
         let info = e.info().clone();
@@ -1080,6 +1273,110 @@ mod tests {
             ..request(vec![query("a", 0.0)], None)
         };
         assert_eq!(invalid_field(plain.optimize(r)), "budget.mode");
+    }
+
+    #[test]
+    fn a_model_with_an_ensemble_serves_the_pessimistic_rule() {
+        let pessimistic = BudgetRequest {
+            selection: Some(Selection::Pessimistic),
+            ..BudgetRequest::default()
+        };
+        let mut e = engine_with("tiny_cascade.json", pessimistic);
+        let info = e.info().clone();
+        assert_eq!(info.default_budget.selection, Selection::Pessimistic);
+        // Every mode's default budget carries the server's rule.
+        assert!(
+            info.search_modes
+                .iter()
+                .all(|m| m.default_budget.selection == Selection::Pessimistic)
+        );
+        let rules: Vec<_> = info.selection_rules.iter().map(|r| r.rule).collect();
+        assert_eq!(rules, [Selection::Argmin, Selection::Pessimistic]);
+        let p = &info.selection_rules[1];
+        assert_eq!((p.ensemble_members, p.kappa), (2, 1.0));
+        assert!(p.ensemble.contains("tiny_full_m1.json"), "{p:?}");
+        let mut warm = query("warm", 0.2);
+        warm.current_gains = Some(Gains::from_array([
+            9.0, 9.0, 12.0, 5.0, 5.0, 8.0, 450.0, 40.0,
+        ]));
+        let vehicles = vec![query("cold", 0.0), warm.clone(), query("far", 1.5)];
+        let out = e.optimize(request(vehicles.clone(), Some(3))).unwrap();
+        // The search's rows, then 2 (cold) or 3 (warm) finalists on F̂ and on the member.
+        let search = SearchBudget::default().candidates_per_vehicle();
+        assert_eq!(out.work.rows_evaluated, 3 * search + 2 + 3 + 2);
+        assert_eq!(out.work.ensemble_rows_evaluated, 2 + 3 + 2);
+        let plain = e
+            .optimize(OptimizeRequest {
+                budget: BudgetRequest {
+                    selection: Some(Selection::Argmin),
+                    ..BudgetRequest::default()
+                },
+                ..request(vehicles.clone(), Some(3))
+            })
+            .unwrap();
+        assert_eq!(plain.work.ensemble_rows_evaluated, 0);
+        let mut members = engine("tiny_full_m1.json", EngineConfig::default());
+        for ((c, a), v) in out.choices.iter().zip(&plain.choices).zip(&vehicles) {
+            assert_eq!(c.selection, Selection::Pessimistic);
+            assert_eq!(a.selection, Selection::Argmin);
+            assert_eq!(a.answer, taco_core::Answer::Search);
+            assert_eq!(a.ensemble, None);
+            let expected = match c.answer {
+                taco_core::Answer::Search => a.gains,
+                taco_core::Answer::CurrentGains => v.current_gains.unwrap(),
+                taco_core::Answer::NominalGains => Gains::from_array(nominal_in(&e.bounds)),
+            };
+            assert_eq!(c.gains, expected);
+            // The reported prediction is F̂'s; the ensemble's mean is that of F̂ and the member.
+            let on = |e: &mut Engine| {
+                e.predict(vec![PredictionRow {
+                    gains: c.gains,
+                    query: v.clone(),
+                }])
+                .unwrap()
+                .measures[0]
+            };
+            let (f, m) = (on(&mut e), on(&mut members));
+            assert_eq!(c.predicted, f);
+            let w = e.default_weights;
+            let (jf, jm) = (cost(&w, &f), cost(&w, &m));
+            let (mean, std) = c.ensemble.unwrap();
+            assert!(
+                (mean - 0.5 * (jf + jm)).abs() < 1e-9,
+                "{mean} vs {jf}, {jm}"
+            );
+            assert!((std - 0.5 * (jf - jm).abs()).abs() < 1e-9);
+        }
+        // Deterministic, and coalescing does not change the answers.
+        let again = e.optimize(request(vehicles.clone(), Some(3))).unwrap();
+        assert_eq!(again.choices, out.choices);
+        let a = e.prepare_optimize(request(vehicles, Some(3))).unwrap();
+        let b = e
+            .prepare_optimize(request(vec![query("other", 0.4)], Some(8)))
+            .unwrap();
+        let both = e.optimize_batch(vec![b, a]);
+        assert_eq!(both[1].as_ref().unwrap().choices, out.choices);
+        // Without an ensemble: the request is refused, and so is the server default.
+        let mut plain = engine("tiny_full.json", EngineConfig::default());
+        assert_eq!(plain.info().selection_rules.len(), 1);
+        let r = OptimizeRequest {
+            budget: pessimistic,
+            ..request(vec![query("a", 0.0)], None)
+        };
+        assert_eq!(invalid_field(plain.optimize(r)), "budget.selection");
+        let e = Engine::load(
+            fixture("tiny_full.json"),
+            1,
+            EngineConfig {
+                default_budget: pessimistic,
+                ..EngineConfig::default()
+            },
+        )
+        .unwrap_err();
+        assert!(
+            matches!(&e, ServerError::InvalidArgument(f) if f.field == "config.default_budget.selection"),
+            "{e:?}"
+        );
     }
 
     #[test]

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
-use taco_core::{BudgetRequest, SearchMode};
+use taco_core::{BudgetRequest, SearchMode, Selection};
 use taco_server::{Engine, EngineConfig, Limits, SearchBudget, ServeConfig};
 use tracing_subscriber::EnvFilter;
 
@@ -67,6 +67,12 @@ struct Args {
     /// Default screened candidates re-evaluated on the model (cascade only; 8).
     #[arg(long)]
     confirm: Option<usize>,
+    /// Default selection rule, every mode: `argmin` (the search's minimum of the model's
+    /// prediction, the paper's rule) or `pessimistic` (the search's answer, the current and
+    /// the nominal gains scored on the model's ensemble `ensemble`: lowest mean + κ·std of J).
+    /// Unset: argmin.
+    #[arg(long, env = "TACO_SELECTION", value_parser = parse_selection)]
+    selection: Option<Selection>,
     /// Requests queued or running at once; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACO_MAX_PENDING", default_value_t = ServeConfig::default().max_pending)]
     max_pending: usize,
@@ -155,6 +161,10 @@ fn parse_mode(s: &str) -> Result<ModeArg, String> {
         .ok_or_else(|| format!("`{s}`: expected one of {}", SearchMode::names()))
 }
 
+fn parse_selection(s: &str) -> Result<Selection, String> {
+    Selection::from_name(s).ok_or_else(|| format!("`{s}`: expected one of {}", Selection::names()))
+}
+
 fn parse_budgets(s: &str) -> Result<Vec<SearchBudget>, String> {
     s.split(';')
         .filter(|p| !p.trim().is_empty())
@@ -179,6 +189,7 @@ fn parse_budgets(s: &str) -> Result<Vec<SearchBudget>, String> {
                 perturbation_std: mode.default_budget().perturbation_std,
                 mode,
                 confirm,
+                selection: Selection::Argmin,
             };
             match (mode, &v[..]) {
                 (SearchMode::Full, &[n, nr, it]) if n > 0 => Ok(b(n, nr, it, 0)),
@@ -369,6 +380,7 @@ fn main() -> ExitCode {
             perturbation_std: args.perturbation_std,
             mode: args.mode.0,
             confirm: args.confirm,
+            selection: args.selection,
         },
     };
     let threads = if args.threads == 0 {

@@ -8,7 +8,9 @@
 //! - `taco_queue_depth` — jobs waiting for the engine (gauge);
 //! - `taco_jobs_dropped_total{reason}` — jobs skipped because their caller left or their
 //!   deadline passed;
-//! - `taco_streams_open` — open TuneStream streams (gauge).
+//! - `taco_streams_open` — open TuneStream streams (gauge);
+//! - `taco_answers_total{selection, answer}` — OptimizeGains/TuneStream answers by selection
+//!   rule and by the candidate that answered (search, current_gains, nominal_gains).
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -68,6 +70,15 @@ fn describe() {
         "Jobs skipped before reaching the predictor (caller gone, deadline passed)"
     );
     metrics::describe_gauge!("taco_streams_open", "Open TuneStream streams");
+    metrics::describe_counter!(
+        "taco_answers_total",
+        "Vehicle answers by selection rule and the candidate that answered"
+    );
+}
+
+/// One vehicle's answer.
+pub fn answer(selection: &'static str, answer: &'static str) {
+    counter!("taco_answers_total", "selection" => selection, "answer" => answer).increment(1);
 }
 
 /// A finished request.

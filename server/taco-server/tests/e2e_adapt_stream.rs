@@ -334,6 +334,7 @@ async fn overload_sheds_with_resource_exhausted() {
         perturbation_std: 0.05,
         mode: pb::SearchMode::Full as i32,
         confirm_candidates: 0,
+        selection: pb::SelectionRule::Argmin as i32,
     };
     let handles: Vec<_> = (0..24)
         .map(|i| {

@@ -82,6 +82,7 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
             perturbation_std: 0.05,
             mode: pb::SearchMode::Full as i32,
             confirm_candidates: 0,
+            selection: pb::SelectionRule::Argmin as i32,
         }),
         seed: None,
     };

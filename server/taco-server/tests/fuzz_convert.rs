@@ -59,6 +59,7 @@ fn budget() -> pb::SearchBudget {
         perturbation_std: Some(0.05),
         mode: Some(taco_core::SearchMode::Cascade),
         confirm: Some(4),
+        selection: Some(taco_core::Selection::Pessimistic),
     })
 }
 

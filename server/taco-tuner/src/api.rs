@@ -5,8 +5,8 @@
 use std::time::Duration;
 
 use taco_core::{
-    BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
-    SearchMode, VehicleQuery,
+    Answer, BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
+    SearchMode, Selection, VehicleQuery,
 };
 use taco_sim::traj::PiecewisePolynomial;
 
@@ -97,6 +97,33 @@ pub struct GainChoice {
     pub predicted: [f32; NUM_MEASURES],
     /// J = wᵀc with the vehicle's weights.
     pub cost: f64,
+    /// The selection rule that answered.
+    pub selection: Selection,
+    /// Which candidate it answered with (argmin: always the search's).
+    pub answer: Answer,
+    /// Pessimistic rule: the ensemble's mean and standard deviation of J for the answer.
+    pub ensemble: Option<(f64, f64)>,
+}
+
+impl GainChoice {
+    /// A prediction for given gains that no search or rule chose (AdaptTrajectory without
+    /// the gain search).
+    pub fn given(
+        vehicle_id: String,
+        gains: Gains,
+        predicted: [f32; NUM_MEASURES],
+        cost: f64,
+    ) -> Self {
+        Self {
+            vehicle_id,
+            gains,
+            predicted,
+            cost,
+            selection: Selection::Argmin,
+            answer: Answer::CurrentGains,
+            ensemble: None,
+        }
+    }
 }
 
 /// Work counters of one request.
@@ -110,6 +137,9 @@ pub struct Work {
     pub screen_rows_evaluated: usize,
     /// Rows of the proposal network π (proposal searches: one per vehicle).
     pub proposal_rows_evaluated: usize,
+    /// Rows of the pessimistic selection on the ensemble members other than F̂ (its rows on F̂
+    /// are in `rows_evaluated`).
+    pub ensemble_rows_evaluated: usize,
     /// FLOPs of those rows on all the networks, in millions (0 when the model metadata does not
     /// record its layer widths).
     pub predictor_mflops: f64,
@@ -182,6 +212,21 @@ pub struct ModelInfo {
     pub supports_adaptation: bool,
     /// Every mode the server answers.
     pub search_modes: Vec<SearchModeInfo>,
+    /// Every selection rule the server answers (the default one is `default_budget.selection`).
+    pub selection_rules: Vec<SelectionInfo>,
+}
+
+/// One selection rule as GetModelInfo describes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelectionInfo {
+    pub rule: Selection,
+    pub description: String,
+    /// Predictors scoring the finalists (F̂ included; 1 for argmin).
+    pub ensemble_members: usize,
+    /// Pessimistic: κ; 0 otherwise.
+    pub kappa: f64,
+    /// Pessimistic: the members' files and how they were trained; empty otherwise.
+    pub ensemble: String,
 }
 
 /// One search mode as GetModelInfo describes it.

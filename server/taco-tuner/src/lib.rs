@@ -20,12 +20,14 @@
 
 pub mod adapt;
 pub mod api;
+pub mod select;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use taco_core::{FieldError, GainBounds, Gains, NUM_GAINS, NUM_MEASURES, SearchBudget, cost};
+use taco_core::{FieldError, GainBounds, NUM_GAINS, NUM_MEASURES, SearchBudget, cost};
 
+use select::nominal_in;
 pub use taco_core::SearchMode;
 
 /// Anything that maps model input rows `[g (8) | context]` to predicted measures in one call
@@ -326,12 +328,6 @@ fn rounds<P: BatchPredictor>(
         }
     }
     Ok(best)
-}
-
-/// The nominal gains moved into `bounds` (an anchor of every cascade search).
-fn nominal_in(bounds: &GainBounds) -> [f64; NUM_GAINS] {
-    let g = Gains::NOMINAL.to_array();
-    std::array::from_fn(|k| g[k].clamp(bounds.0[k][0], bounds.0[k][1]))
 }
 
 /// The [`SearchMode::Cascade`] search (see the module docs): the random-search rounds on
@@ -774,7 +770,7 @@ mod tests {
             assert!(ch.cost < 0.05, "{ch:?}");
         }
         // Never worse on F̂ than the anchors: the current and the nominal gains.
-        for a in [warm.current.unwrap(), Gains::NOMINAL.to_array()] {
+        for a in [warm.current.unwrap(), taco_core::Gains::NOMINAL.to_array()] {
             let row: Vec<f32> = a.iter().map(|v| *v as f32).chain([0.0; 3]).collect();
             assert!(c[1].cost <= f64::from(full.predict(&row, 1).unwrap()[0][0]));
         }

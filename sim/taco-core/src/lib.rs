@@ -21,4 +21,4 @@ pub use error::FieldError;
 pub use gains::{GAIN_NAMES, GainBounds, Gains, NUM_GAINS, TRAINING_GAIN_BOUNDS};
 pub use layout::{LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, Lookahead, ModelKind, OBS_DIM, Observation};
 pub use measures::{MEASURE_NAMES, MEASURE_UNITS, NUM_MEASURES, cost};
-pub use query::{BudgetRequest, SearchBudget, SearchMode, VehicleQuery};
+pub use query::{Answer, BudgetRequest, SearchBudget, SearchMode, Selection, VehicleQuery};

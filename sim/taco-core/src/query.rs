@@ -90,6 +90,70 @@ impl std::fmt::Display for SearchMode {
     }
 }
 
+/// How the answer is picked from the search's result (issue 13, "safe selection").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// The search's minimum of F̂'s predicted cost (the paper's rule).
+    #[default]
+    Argmin,
+    /// The search's answer, the current gains (when sent) and the nominal gains are scored on
+    /// every member of the model's ensemble; the lowest mean + κ·std of the members' costs
+    /// answers, so a candidate the members disagree on loses to a safe one they agree on.
+    Pessimistic,
+}
+
+impl Selection {
+    pub const ALL: [Selection; 2] = [Selection::Argmin, Selection::Pessimistic];
+
+    /// The name used by command lines, JSON and GetModelInfo.
+    pub fn name(self) -> &'static str {
+        match self {
+            Selection::Argmin => "argmin",
+            Selection::Pessimistic => "pessimistic",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == s)
+    }
+
+    /// The rules' names, comma-separated (for command-line errors).
+    pub fn names() -> String {
+        let names: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+        names.join(", ")
+    }
+}
+
+impl std::fmt::Display for Selection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Which candidate a selection answered with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Answer {
+    /// The search's result.
+    #[default]
+    Search,
+    /// The vehicle's current gains (a safe candidate).
+    CurrentGains,
+    /// The nominal gains (a safe candidate).
+    NominalGains,
+}
+
+impl Answer {
+    pub fn name(self) -> &'static str {
+        match self {
+            Answer::Search => "search",
+            Answer::CurrentGains => "current_gains",
+            Answer::NominalGains => "nominal_gains",
+        }
+    }
+}
+
 /// The random-search budget (paper §IV-B): N uniform candidates, then `iterations` rounds of
 /// N_r Gaussian perturbations of the best so far plus N fresh uniform ones; in
 /// [`SearchMode::Cascade`] these rounds run on the screening predictor.
@@ -109,6 +173,9 @@ pub struct SearchBudget {
     /// Cascade: screened candidates re-evaluated on F̂ (besides the anchors). 0 in Full mode.
     #[serde(default)]
     pub confirm: usize,
+    /// How the answer is picked from the search's result (every mode).
+    #[serde(default)]
+    pub selection: Selection,
 }
 
 impl Default for SearchBudget {
@@ -120,6 +187,7 @@ impl Default for SearchBudget {
             perturbation_std: 0.05,
             mode: SearchMode::Full,
             confirm: 0,
+            selection: Selection::Argmin,
         }
     }
 }
@@ -139,6 +207,7 @@ impl SearchBudget {
         perturbation_std: 0.05,
         mode: SearchMode::Cascade,
         confirm: 8,
+        selection: Selection::Argmin,
     };
 
     /// The proposal search's default budget (issue 14; chosen on validation states, see
@@ -152,6 +221,7 @@ impl SearchBudget {
         perturbation_std: 0.1,
         mode: SearchMode::Proposal,
         confirm: 0,
+        selection: Selection::Argmin,
     };
 
     /// Candidates of the random search per vehicle (in Cascade mode: screened ones, without
@@ -245,6 +315,8 @@ pub struct BudgetRequest {
     /// fields.
     pub mode: Option<SearchMode>,
     pub confirm: Option<usize>,
+    /// `None`: the server's default rule (whatever the mode).
+    pub selection: Option<Selection>,
 }
 
 impl BudgetRequest {
@@ -257,6 +329,7 @@ impl BudgetRequest {
             perturbation_std,
             mode,
             confirm,
+            selection,
         } = b;
         Self {
             uniform_samples: Some(uniform_samples),
@@ -266,6 +339,7 @@ impl BudgetRequest {
             mode: Some(mode),
             // 0 (Full mode) is "unset" on the wire; it resolves to the Full mode's 0.
             confirm: (confirm != 0).then_some(confirm),
+            selection: Some(selection),
         }
     }
 
@@ -276,7 +350,8 @@ impl BudgetRequest {
 
     /// The budget this request asks for: its mode (or `defaults`' mode), the fields it sets,
     /// and for the others `defaults`' values when the mode is `defaults`' mode, else that
-    /// mode's [`SearchMode::default_budget`].
+    /// mode's [`SearchMode::default_budget`]. The selection rule, when unset, is `defaults`'
+    /// whatever the mode.
     pub fn resolve(&self, defaults: &SearchBudget) -> SearchBudget {
         let mode = self.mode.unwrap_or(defaults.mode);
         let base = if mode == defaults.mode {
@@ -291,6 +366,7 @@ impl BudgetRequest {
             perturbation_std: self.perturbation_std.unwrap_or(base.perturbation_std),
             mode,
             confirm: self.confirm.unwrap_or(base.confirm),
+            selection: self.selection.unwrap_or(defaults.selection),
         }
     }
 }
@@ -353,6 +429,29 @@ mod tests {
         }
         .resolve(&SearchBudget::CASCADE);
         assert_eq!(back, SearchBudget::default());
+        // The server's selection rule carries over to a request naming another mode …
+        let safe = SearchBudget {
+            selection: Selection::Pessimistic,
+            ..SearchBudget::default()
+        };
+        let other = BudgetRequest {
+            mode: Some(SearchMode::Proposal),
+            ..Default::default()
+        }
+        .resolve(&safe);
+        assert_eq!(other.selection, Selection::Pessimistic);
+        assert_eq!(other.perturbations, SearchBudget::PROPOSAL.perturbations);
+        // … and a request can name its own.
+        let own = BudgetRequest {
+            selection: Some(Selection::Argmin),
+            ..Default::default()
+        }
+        .resolve(&safe);
+        assert_eq!(own.selection, Selection::Argmin);
+        for r in Selection::ALL {
+            assert_eq!(Selection::from_name(r.name()), Some(r));
+        }
+        assert_eq!(Selection::from_name("best"), None);
     }
 
     #[test]

@@ -221,5 +221,7 @@ pub fn small_budget() -> pb::SearchBudget {
         // The server's default mode.
         mode: pb::SearchMode::Unspecified as i32,
         confirm_candidates: 0,
+        // The server's default rule.
+        selection: pb::SelectionRule::Unspecified as i32,
     }
 }

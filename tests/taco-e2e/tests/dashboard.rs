@@ -247,6 +247,7 @@ async fn every_metric_the_dashboard_queries_is_exported() {
             perturbation_std: 0.05,
             mode: pb::SearchMode::Full as i32,
             confirm_candidates: 0,
+            selection: pb::SelectionRule::Argmin as i32,
         }),
         seed: Some(3),
     };
