@@ -35,6 +35,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/full.json", help="model metadata JSON")
     p.add_argument("--data", required=True, help="ranking dataset folder (taco-sim / taco-dagger)")
+    p.add_argument("--ensemble", action="store_true",
+                   help="also rank by every member of the model's `ensemble` and by the members' "
+                        "mean prediction (J = wᵀc is linear, so the mean of the members' J)")
     args = p.parse_args()
     with open(args.model) as f:
         meta = json.load(f)
@@ -42,8 +45,23 @@ def main() -> None:
     group = int(ds.manifest["config"].get("gains_per_state", 1))
     if group < 2:
         raise SystemExit(f"{args.data}: gains_per_state is {group}; a ranking set needs >= 2")
-    pred = predict(os.path.join(os.path.dirname(args.model), meta["onnx"]), ds.x)
-    out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, meta["default_cost_weights"])
+    here = os.path.dirname(args.model)
+    pred = predict(os.path.join(here, meta["onnx"]), ds.x)
+    w = meta["default_cost_weights"]
+    out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, w)
+    if args.ensemble:
+        members = (meta.get("ensemble") or {}).get("members") or []
+        if not members:
+            raise SystemExit(f"{args.model}: no `ensemble` in the metadata")
+        preds = [pred]
+        out["members"] = {}
+        for m in members:
+            with open(os.path.join(here, m)) as f:
+                mm = json.load(f)
+            preds.append(predict(os.path.join(here, mm["onnx"]), ds.x))
+            out["members"][m] = M.ranking_metrics(preds[-1], ds.measures, ds.crashed, group, w)
+        out["ensemble_mean"] = M.ranking_metrics(np.mean(preds, axis=0), ds.measures,
+                                                 ds.crashed, group, w)
     out["model"] = args.model
     out["data"] = args.data
     out["policy"] = ds.manifest.get("policy")

@@ -1,6 +1,7 @@
-//! Parity of the shipped models (models/{full,notraj,full_screen}.json +
+//! Parity of the shipped models (models/{full,notraj,full_screen,full_m1..3}.json +
 //! models/fixtures/*_parity.json) with their PyTorch outputs; full_screen is the Full model's
-//! screening model (kind "full", named by full.json's `screen_model`).
+//! screening model (kind "full", named by full.json's `screen_model`), full_m1..3 the other
+//! members of its ensemble (named by full.json's `ensemble`).
 //!
 //! Until the trained models land, a missing model is reported and the test passes. A model
 //! that exists (json or onnx) must load and match its fixture, or the test fails.
@@ -21,6 +22,9 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
         ("full", "full"),
         ("notraj", "notraj"),
         ("full_screen", "full"),
+        ("full_m1", "full"),
+        ("full_m2", "full"),
+        ("full_m3", "full"),
     ] {
         let json = dir.join(format!("{name}.json"));
         let onnx = dir.join(format!("{name}.onnx"));
@@ -61,13 +65,20 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
 #[test]
 fn shipped_models_match_pytorch() {
     let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
-    eprintln!("shipped models checked: {n}/3");
+    eprintln!("shipped models checked: {n}/6");
     let full = common::load(&common::manifest_dir().join("../full.json"));
     assert_eq!(
         full.metadata().screen_model.as_deref(),
         Some("full_screen.json"),
         "full.json names its screening model"
     );
+    let members = &full
+        .metadata()
+        .ensemble
+        .as_ref()
+        .expect("full.json names its ensemble")
+        .members;
+    assert_eq!(members, &["full_m1.json", "full_m2.json", "full_m3.json"]);
 }
 
 /// A models/ look-alike built from the tiny fixtures, in a temp dir.
@@ -80,6 +91,9 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
         ("full", "full"),
         ("notraj", "notraj"),
         ("full_screen", "full"),
+        ("full_m1", "full"),
+        ("full_m2", "full"),
+        ("full_m3", "full"),
     ] {
         std::fs::copy(
             common::fixture(&format!("tiny_{src}.onnx")),

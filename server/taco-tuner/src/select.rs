@@ -152,7 +152,9 @@ pub fn pessimistic<P: BatchPredictor>(
         );
     }
     let members = costs.len() as f64;
-    let mut out: Vec<Option<(f64, usize, (f64, f64))>> = vec![None; queries.len()];
+    /// A query's best finalist so far: score, row, (mean, std).
+    type Best = Option<(f64, usize, (f64, f64))>;
+    let mut out: Vec<Best> = vec![None; queries.len()];
     for j in 0..n {
         let js: Vec<f64> = costs.iter().map(|c| c[j]).collect();
         if js.iter().any(|v| !v.is_finite()) {
