@@ -243,6 +243,104 @@ impl GrpcTuner {
     }
 }
 
+impl GrpcTuner {
+    /// The budget this client sends (`None`: the server's default).
+    pub fn budget(&self) -> Option<pb::SearchBudget> {
+        self.budget
+    }
+
+    /// Opens a TuneStream (one vehicle's requests in order, answers in order, errors in
+    /// band). Fails if the server does not accept the stream within `timeout`.
+    pub async fn open_stream(&self, timeout: Duration) -> Result<TuneStreamClient, CallError> {
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+        self.authorize(&mut req);
+        let mut client = self.client.clone();
+        match tokio::time::timeout(timeout, client.tune_stream(req)).await {
+            Err(_) => Err(CallError::Timeout),
+            Ok(Err(s)) => Err(CallError::Status(s)),
+            Ok(Ok(r)) => Ok(TuneStreamClient {
+                tx,
+                answers: r.into_inner(),
+                budget: self.budget,
+            }),
+        }
+    }
+}
+
+/// An open TuneStream: [`TuneStreamClient::send`] one message per request,
+/// [`TuneStreamClient::next`] the answers in the order sent.
+#[derive(Debug)]
+pub struct TuneStreamClient {
+    tx: tokio::sync::mpsc::Sender<pb::TuneStreamRequest>,
+    answers: tonic::Streaming<pb::TuneStreamResponse>,
+    budget: Option<pb::SearchBudget>,
+}
+
+/// One TuneStream answer in domain terms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamAnswer {
+    pub sequence: u64,
+    /// The gains and the server's compute time (ms), or the in-band error's code and message.
+    pub result: Result<(Gains, f64), (tonic::Code, String)>,
+}
+
+/// A gRPC code from its canonical name ("RESOURCE_EXHAUSTED"); Unknown for other names.
+pub fn code_from_name(name: &str) -> tonic::Code {
+    (0..=16)
+        .map(tonic::Code::from_i32)
+        .find(|c| {
+            let debug = format!("{c:?}");
+            let mut snake = String::new();
+            for (i, ch) in debug.chars().enumerate() {
+                if ch.is_uppercase() && i > 0 {
+                    snake.push('_');
+                }
+                snake.push(ch.to_ascii_uppercase());
+            }
+            snake == name
+        })
+        .unwrap_or(tonic::Code::Unknown)
+}
+
+impl TuneStreamClient {
+    /// Sends one request (`query` from [`query_to_pb`]) with the client's budget.
+    pub async fn send(&self, sequence: u64, query: pb::VehicleQuery) -> Result<(), CallError> {
+        self.tx
+            .send(pb::TuneStreamRequest {
+                sequence,
+                query: Some(query),
+                budget: self.budget,
+                seed: None,
+            })
+            .await
+            .map_err(|_| CallError::Status(tonic::Status::unavailable("the stream is closed")))
+    }
+
+    /// The next answer; `None` when the server closed the stream.
+    pub async fn next(&mut self) -> Result<Option<StreamAnswer>, CallError> {
+        let Some(r) = self.answers.message().await.map_err(CallError::Status)? else {
+            return Ok(None);
+        };
+        let compute = r.timing.map_or(0.0, |t| t.compute_ms);
+        let result = match r.result {
+            Some(pb::tune_stream_response::Result::Choice(c)) => {
+                taco_proto::gains_from_pb(c.gains, "choice.gains")
+                    .map(|g| (g, compute))
+                    .map_err(|e| (tonic::Code::Internal, e.to_string()))
+            }
+            Some(pb::tune_stream_response::Result::Error(e)) => {
+                Err((code_from_name(&e.code), e.message))
+            }
+            None => Err((tonic::Code::Internal, "an answer without a result".into())),
+        };
+        Ok(Some(StreamAnswer {
+            sequence: r.sequence,
+            result,
+        }))
+    }
+}
+
 /// One AdaptTrajectory call in domain terms (see `taco.v1.AdaptTrajectoryRequest`).
 #[derive(Debug, Clone)]
 pub struct AdaptCall {
@@ -452,6 +550,27 @@ impl Tuner for GrpcTuner {
 mod tests {
     use super::*;
     use taco_core::FieldError;
+
+    #[test]
+    fn codes_from_their_names() {
+        for c in [
+            tonic::Code::Ok,
+            tonic::Code::InvalidArgument,
+            tonic::Code::DeadlineExceeded,
+            tonic::Code::ResourceExhausted,
+            tonic::Code::Unauthenticated,
+        ] {
+            let name = match c {
+                tonic::Code::Ok => "OK",
+                tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
+                tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+                tonic::Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+                _ => "UNAUTHENTICATED",
+            };
+            assert_eq!(code_from_name(name), c);
+        }
+        assert_eq!(code_from_name("NOT_A_CODE"), tonic::Code::Unknown);
+    }
 
     #[test]
     fn loopback_targets() {

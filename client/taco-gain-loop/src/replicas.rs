@@ -270,6 +270,12 @@ impl ReplicaSet {
     }
 
     /// The replicas' URLs, in the order given.
+    /// A connection of replica `k % replicas` (round robin over its connections), for calls
+    /// that stay on one replica (TuneStream).
+    pub fn connection(&self, k: usize) -> GrpcTuner {
+        self.replicas[k % self.replicas.len()].connection().clone()
+    }
+
     pub fn urls(&self) -> Vec<String> {
         self.replicas.iter().map(|r| r.url.clone()).collect()
     }

@@ -6,6 +6,10 @@
 //! vehicle's next request, and the delay is reported as send lag), each request cancelled at its
 //! deadline. The requests replay realistic flights ([`QueryPool`]). It stops by itself after
 //! the duration plus at most one deadline.
+//!
+//! With `streams`, each vehicle opens one TuneStream for the whole test and sends its requests
+//! through it; a stream carries one request at a time, so a tick whose previous request is
+//! still unanswered is skipped (counted), and an answer later than the deadline is a miss.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -36,6 +40,8 @@ pub struct LoadtestConfig {
     pub seed: u64,
     /// The servers' pids, to report their CPU time (same machine only).
     pub server_pids: Vec<u32>,
+    /// One TuneStream per vehicle (closed loop: the next request only after the answer).
+    pub streams: bool,
     pub budget: Option<BudgetRequest>,
     /// TLS roots and token.
     pub security: ClientSecurity,
@@ -99,12 +105,23 @@ pub struct LoadtestReport {
     pub server_compute_ms: Option<Summary>,
     /// How late requests left compared with their schedule, ms (client saturation).
     pub send_lag_ms: Option<Summary>,
+    /// Streams: how many were opened and accepted, ticks skipped because the previous request
+    /// was still unanswered, and streams the server closed or broke before the end.
+    pub streams: Option<StreamCounts>,
     pub wall_s: f64,
     pub client_cpu_s: Option<f64>,
     /// CPU time of the --server-pid processes together.
     pub server_cpu_s: Option<f64>,
     /// Per replica: calls answered and failed (a failed call moved on to the next replica).
     pub replicas: Vec<ReplicaStats>,
+}
+
+/// What the TuneStream mode counts besides the requests.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct StreamCounts {
+    pub opened: u64,
+    pub skipped_ticks: u64,
+    pub broken: u64,
 }
 
 const CODES: usize = 17;
@@ -118,6 +135,7 @@ struct Record {
     latency_ms: Vec<f32>,
     compute_ms: Vec<f32>,
     lag_ms: Vec<f32>,
+    streams: StreamCounts,
 }
 
 fn code_name(i: usize) -> String {
@@ -130,6 +148,101 @@ fn servers_cpu_s(pids: &[u32]) -> Option<f64> {
         return None;
     }
     pids.iter().map(|p| cpu_seconds(Some(*p))).sum()
+}
+
+/// One vehicle's request schedule: ticks at `t0 + k · period` before `end`.
+#[derive(Debug, Clone, Copy)]
+struct Schedule {
+    t0: Instant,
+    period: Duration,
+    end: Instant,
+    deadline: Duration,
+}
+
+/// One vehicle over one TuneStream (module docs).
+async fn stream_vehicle(tuner: GrpcTuner, v: usize, pool: &QueryPool, s: Schedule) -> Record {
+    let mut rec = Record::default();
+    let fail = |rec: &mut Record, c: tonic::Code| rec.codes[(c as usize).min(CODES - 1)] += 1;
+    let mut stream = match tuner.open_stream(Duration::from_secs(5)).await {
+        Ok(st) => st,
+        Err(e) => {
+            rec.streams.broken += 1;
+            fail(&mut rec, e.code());
+            return rec;
+        }
+    };
+    rec.streams.opened += 1;
+    let id = format!("lt{v}");
+    let mut current: Option<taco_core::Gains> = None;
+    // The request in flight: (sequence, sent at).
+    let mut pending: Option<(u64, Instant)> = None;
+    let mut k = 0u64;
+    loop {
+        let at = s.t0 + s.period * u32::try_from(k).unwrap_or(u32::MAX);
+        let ticking = at < s.end;
+        if !ticking && pending.is_none() {
+            break;
+        }
+        // After the last tick, wait for the pending answer until its deadline at most.
+        let give_up = pending.map_or(s.end, |(_, sent)| sent + s.deadline);
+        tokio::select! {
+            () = tokio::time::sleep_until(at), if ticking => {
+                k += 1;
+                if pending.is_some() {
+                    rec.streams.skipped_ticks += 1;
+                    continue;
+                }
+                let sent = Instant::now();
+                rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
+                let q = query_to_pb(&id, pool.get(v, k - 1), current);
+                rec.sent += 1;
+                if let Err(e) = stream.send(k - 1, q).await {
+                    rec.streams.broken += 1;
+                    fail(&mut rec, e.code());
+                    break;
+                }
+                pending = Some((k - 1, sent));
+            }
+            () = tokio::time::sleep_until(give_up), if !ticking => {
+                rec.timeouts += 1;
+                fail(&mut rec, tonic::Code::DeadlineExceeded);
+                break;
+            }
+            answer = stream.next() => match answer {
+                Ok(Some(a)) => {
+                    let Some((seq, sent)) = pending else { continue };
+                    if a.sequence != seq {
+                        continue;
+                    }
+                    pending = None;
+                    let lat = sent.elapsed();
+                    match a.result {
+                        _ if lat > s.deadline => {
+                            rec.timeouts += 1;
+                            fail(&mut rec, tonic::Code::DeadlineExceeded);
+                        }
+                        Ok((g, compute_ms)) => {
+                            rec.ok += 1;
+                            rec.latency_ms.push((lat.as_secs_f64() * 1e3) as f32);
+                            rec.compute_ms.push(compute_ms as f32);
+                            current = Some(g);
+                        }
+                        Err((code, _)) => fail(&mut rec, code),
+                    }
+                }
+                Ok(None) => {
+                    rec.streams.broken += 1;
+                    break;
+                }
+                Err(e) => {
+                    rec.streams.broken += 1;
+                    fail(&mut rec, e.code());
+                    break;
+                }
+            },
+        }
+    }
+    rec
 }
 
 /// Runs the load test (inside a tokio runtime).
@@ -166,6 +279,19 @@ pub async fn loadtest(
         let replicas = replicas.clone();
         let pool = pool.clone();
         let deadline = cfg.deadline;
+        if cfg.streams {
+            let tuner = replicas.connection(v);
+            let sched = Schedule {
+                t0: t0 + phase,
+                period,
+                end,
+                deadline,
+            };
+            tasks.push(tokio::spawn(async move {
+                stream_vehicle(tuner, v, &pool, sched).await
+            }));
+            continue;
+        }
         tasks.push(tokio::spawn(async move {
             let mut rec = Record::default();
             let id = format!("lt{v}");
@@ -224,6 +350,9 @@ pub async fn loadtest(
         all.latency_ms.extend(r.latency_ms);
         all.compute_ms.extend(r.compute_ms);
         all.lag_ms.extend(r.lag_ms);
+        all.streams.opened += r.streams.opened;
+        all.streams.skipped_ticks += r.streams.skipped_ticks;
+        all.streams.broken += r.streams.broken;
     }
     let wall = (Instant::now() - t0).as_secs_f64();
     let cpu1 = (cpu_seconds(None), servers_cpu_s(&cfg.server_pids));
@@ -251,6 +380,7 @@ pub async fn loadtest(
         latency_ms: Summary::of(&f64s(&all.latency_ms)),
         server_compute_ms: Summary::of(&f64s(&all.compute_ms)),
         send_lag_ms: Summary::of(&f64s(&all.lag_ms)),
+        streams: cfg.streams.then_some(all.streams),
         wall_s: wall,
         client_cpu_s: cpu0.0.zip(cpu1.0).map(|(a, b)| b - a),
         server_cpu_s: cpu0.1.zip(cpu1.1).map(|(a, b)| b - a),
@@ -310,6 +440,13 @@ impl std::fmt::Display for LoadtestReport {
                 f,
                 "send lag behind schedule: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
                 l.p50, l.p99, l.max
+            )?;
+        }
+        if let Some(st) = self.streams {
+            writeln!(
+                f,
+                "TuneStreams: {} of {} opened, {} ticks skipped (previous request unanswered), {} closed or broken early",
+                st.opened, self.vehicles, st.skipped_ticks, st.broken
             )?;
         }
         if self.replicas.len() > 1 {

@@ -183,6 +183,52 @@ fn loadtest_and_latency_against_the_server() {
     assert_eq!(v["latency_ms"]["n"], 20);
 }
 
+/// `loadtest --streams`: one TuneStream per vehicle, 300 at once, every request answered on
+/// its stream; and the pessimistic selection rule over the streams (the shipped ensemble).
+#[test]
+fn loadtest_over_tune_streams() {
+    let server = Server::start(&server_bin(), &model(), &["--max-pending", "512"]);
+    let url = server.url();
+    let out = tmp("streams.json");
+    let mut args = vec![
+        "loadtest",
+        "--server",
+        &url,
+        "--streams",
+        "--vehicles",
+        "300",
+        "--duration-s",
+        "2",
+        "--deadline-ms",
+        "5000",
+        "--selection",
+        "pessimistic",
+        // A light search: the test is about the streams, not the engine's throughput.
+        "--uniform-samples",
+        "16",
+        "--perturbations",
+        "8",
+        "--iterations",
+        "1",
+        "--json",
+        out.to_str().unwrap(),
+    ];
+    let stdout = taco_sim_ok(&args);
+    let v = json(&out);
+    assert_eq!(v["streams"]["opened"], 300, "{stdout}");
+    assert_eq!(v["streams"]["broken"], 0, "{stdout}");
+    // Every tick that found its stream free sent a request, and each got its answer.
+    let sent = v["sent"].as_u64().unwrap();
+    let skipped = v["streams"]["skipped_ticks"].as_u64().unwrap();
+    assert_eq!(sent + skipped, 1200, "{stdout}");
+    assert_eq!(v["ok"], sent, "{stdout}");
+    assert_eq!(v["errors_by_code"], serde_json::json!({}), "{stdout}");
+    assert!(
+        stdout.contains("TuneStreams: 300 of 300 opened"),
+        "{stdout}"
+    );
+}
+
 /// A server on a given port (the harness always picks a free one); killed on drop.
 struct Restarted(Child);
 

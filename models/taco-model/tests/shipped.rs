@@ -123,7 +123,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
 
 #[test]
 fn shipped_check_passes_on_a_complete_dir() {
-    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 3);
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 6);
 }
 
 #[test]

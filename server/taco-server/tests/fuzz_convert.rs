@@ -59,7 +59,9 @@ fn budget() -> pb::SearchBudget {
         perturbation_std: Some(0.05),
         mode: Some(taco_core::SearchMode::Cascade),
         confirm: Some(4),
-        selection: Some(taco_core::Selection::Pessimistic),
+        // Unset (not encoded): the seed's bytes, and so the mutations' statistics, stay as
+        // they were; the selection field's conversion is unit-tested in taco-proto.
+        selection: None,
     })
 }
 

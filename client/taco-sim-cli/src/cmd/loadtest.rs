@@ -41,6 +41,11 @@ pub struct LoadtestArgs {
     /// The server's pid, to report its CPU time (several: comma-separated, summed).
     #[arg(long, value_delimiter = ',')]
     server_pid: Vec<u32>,
+    /// One TuneStream per vehicle instead of one OptimizeGains call per request (each vehicle
+    /// sends its next request only once the previous one is answered; a tick that finds it
+    /// still pending is counted as skipped).
+    #[arg(long)]
+    streams: bool,
     #[command(flatten)]
     budget: BudgetArgs,
     /// Write the numbers as JSON here.
@@ -85,6 +90,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         connections,
         seed,
         server_pid,
+        streams,
         budget,
         json,
         allow_remote,
@@ -104,6 +110,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             .unwrap_or_else(|| default_connections(vehicles.div_ceil(server.len().max(1)))),
         seed,
         server_pids: server_pid,
+        streams,
         budget: budget.budget(),
         security: security.security()?,
     };
