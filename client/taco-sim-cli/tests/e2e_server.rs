@@ -190,7 +190,7 @@ fn loadtest_over_tune_streams() {
     let server = Server::start(&server_bin(), &model(), &["--max-pending", "512"]);
     let url = server.url();
     let out = tmp("streams.json");
-    let mut args = vec![
+    let args = vec![
         "loadtest",
         "--server",
         &url,
