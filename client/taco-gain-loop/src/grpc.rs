@@ -285,24 +285,6 @@ pub struct StreamAnswer {
     pub result: Result<(Gains, f64), (tonic::Code, String)>,
 }
 
-/// A gRPC code from its canonical name ("RESOURCE_EXHAUSTED"); Unknown for other names.
-pub fn code_from_name(name: &str) -> tonic::Code {
-    (0..=16)
-        .map(tonic::Code::from_i32)
-        .find(|c| {
-            let debug = format!("{c:?}");
-            let mut snake = String::new();
-            for (i, ch) in debug.chars().enumerate() {
-                if ch.is_uppercase() && i > 0 {
-                    snake.push('_');
-                }
-                snake.push(ch.to_ascii_uppercase());
-            }
-            snake == name
-        })
-        .unwrap_or(tonic::Code::Unknown)
-}
-
 impl TuneStreamClient {
     /// Sends one request (`query` from [`query_to_pb`]) with the client's budget.
     pub async fn send(&self, sequence: u64, query: pb::VehicleQuery) -> Result<(), CallError> {
@@ -330,7 +312,7 @@ impl TuneStreamClient {
                     .map_err(|e| (tonic::Code::Internal, e.to_string()))
             }
             Some(pb::tune_stream_response::Result::Error(e)) => {
-                Err((code_from_name(&e.code), e.message))
+                Err((taco_proto::code_from_name(&e.code), e.message))
             }
             None => Err((tonic::Code::Internal, "an answer without a result".into())),
         };
@@ -550,27 +532,6 @@ impl Tuner for GrpcTuner {
 mod tests {
     use super::*;
     use taco_core::FieldError;
-
-    #[test]
-    fn codes_from_their_names() {
-        for c in [
-            tonic::Code::Ok,
-            tonic::Code::InvalidArgument,
-            tonic::Code::DeadlineExceeded,
-            tonic::Code::ResourceExhausted,
-            tonic::Code::Unauthenticated,
-        ] {
-            let name = match c {
-                tonic::Code::Ok => "OK",
-                tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
-                tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
-                tonic::Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
-                _ => "UNAUTHENTICATED",
-            };
-            assert_eq!(code_from_name(name), c);
-        }
-        assert_eq!(code_from_name("NOT_A_CODE"), tonic::Code::Unknown);
-    }
 
     #[test]
     fn loopback_targets() {

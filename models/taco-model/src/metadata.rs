@@ -82,7 +82,11 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-9 * b.abs().max(1.0)
 }
 
-fn mismatch(field: &'static str, expected: impl ToString, found: impl ToString) -> MetadataError {
+pub(crate) fn mismatch(
+    field: &'static str,
+    expected: impl ToString,
+    found: impl ToString,
+) -> MetadataError {
     MetadataError::Mismatch {
         field,
         expected: expected.to_string(),
@@ -112,28 +116,38 @@ fn names_diff<S: AsRef<str>>(expected: &[S], found: &[String]) -> Option<String>
         })
 }
 
+/// Parses JSON into `T`, an error naming the field (`path` only names the source).
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned>(json: &str, path: &Path) -> Result<T> {
+    let de = &mut serde_json::Deserializer::from_str(json);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let field = e.path().to_string();
+        ModelError::Json {
+            path: path.to_path_buf(),
+            error: FieldError::new(field, e.into_inner().to_string()),
+        }
+    })
+}
+
+/// Reads and parses a JSON file into `T` ([`parse_json`]).
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_json(&text, path)
+}
+
 impl ModelMetadata {
     /// Parses metadata JSON (without validating it; see [`ModelMetadata::validate`]).
     /// `path` only names the source in errors.
     pub fn from_json_str(json: &str, path: &Path) -> Result<Self> {
-        let de = &mut serde_json::Deserializer::from_str(json);
-        serde_path_to_error::deserialize(de).map_err(|e| {
-            let field = e.path().to_string();
-            ModelError::Json {
-                path: path.to_path_buf(),
-                error: FieldError::new(field, e.into_inner().to_string()),
-            }
-        })
+        parse_json(json, path)
     }
 
     /// Reads, parses and validates a metadata file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let meta = Self::from_json_str(&text, path)?;
+        let meta: Self = read_json(path)?;
         meta.validate().map_err(|source| ModelError::Metadata {
             path: path.to_path_buf(),
             source,

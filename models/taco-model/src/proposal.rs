@@ -17,9 +17,10 @@ use std::path::{Path, PathBuf};
 use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::{Deserialize, Serialize};
-use taco_core::{FieldError, GAIN_NAMES, MEASURE_NAMES, ModelKind, NUM_GAINS};
+use taco_core::{GAIN_NAMES, MEASURE_NAMES, ModelKind, NUM_GAINS};
 
 use crate::error::{InputError, MetadataError, ModelError, Result};
+use crate::metadata::{mismatch, read_json};
 use crate::predictor::{Predictor, PredictorConfig, describe};
 
 /// Metadata format tag of a proposal model.
@@ -71,30 +72,10 @@ pub struct ProposalMetadata {
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
-fn mismatch(field: &'static str, expected: impl ToString, found: impl ToString) -> MetadataError {
-    MetadataError::Mismatch {
-        field,
-        expected: expected.to_string(),
-        found: found.to_string(),
-    }
-}
-
 impl ProposalMetadata {
     /// Reads and parses a metadata file (see [`ProposalMetadata::validate`]).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let de = &mut serde_json::Deserializer::from_str(&text);
-        serde_path_to_error::deserialize(de).map_err(|e| {
-            let field = e.path().to_string();
-            ModelError::Json {
-                path: path.to_path_buf(),
-                error: FieldError::new(field, e.into_inner().to_string()),
-            }
-        })
+        read_json(path.as_ref())
     }
 
     /// Checks the format, tensor names, layout (for a predictor of `kind`), heads and gains.

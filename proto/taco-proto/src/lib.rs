@@ -434,6 +434,39 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
     ))
 }
 
+/// The canonical gRPC name of a code (`INVALID_ARGUMENT`), as in the gRPC spec: what
+/// `StreamError.code` carries.
+pub fn code_name(code: tonic::Code) -> &'static str {
+    use tonic::Code;
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+/// The code of a canonical name ([`code_name`]'s inverse); `Unknown` for other names.
+pub fn code_from_name(name: &str) -> tonic::Code {
+    (0..=16)
+        .map(tonic::Code::from_i32)
+        .find(|c| code_name(*c) == name)
+        .unwrap_or(tonic::Code::Unknown)
+}
+
 /// Per-request overrides → wire (`None` fields are sent as 0: the server's defaults).
 pub fn budget_request_to_pb(b: &BudgetRequest) -> pb::SearchBudget {
     let BudgetRequest {
@@ -799,6 +832,19 @@ mod tests {
         for a in [Answer::Search, Answer::CurrentGains, Answer::NominalGains] {
             assert_eq!(answer_from_pb(answer_to_pb(a) as i32), a);
         }
+    }
+
+    #[test]
+    fn code_names_round_trip() {
+        for i in 0..=16 {
+            let c = tonic::Code::from_i32(i);
+            assert_eq!(code_from_name(code_name(c)), c);
+        }
+        assert_eq!(
+            code_name(tonic::Code::ResourceExhausted),
+            "RESOURCE_EXHAUSTED"
+        );
+        assert_eq!(code_from_name("NOT_A_CODE"), tonic::Code::Unknown);
     }
 
     #[test]

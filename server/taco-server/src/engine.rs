@@ -92,16 +92,12 @@ pub struct Engine {
     screen: Option<ModelPredictor>,
     /// The gain proposal of proposal searches (when the model's metadata names one).
     proposer: Option<ModelProposer>,
-    /// FLOPs per row of (F̂_s, F̂); 0 where the metadata does not record the widths.
-    flops_per_row: (f64, f64),
-    /// FLOPs per row of π (0 without a proposal model).
-    proposal_flops: f64,
+    /// FLOPs per row of every network; 0 where the metadata does not record the widths.
+    flops: Flops,
     /// The ensemble members other than F̂ (pessimistic selection; empty without an ensemble).
     ensemble: Vec<ModelPredictor>,
     /// The pessimistic rule's settings (κ from the model metadata).
     rule: PessimisticRule,
-    /// FLOPs of one row on every member other than F̂ together.
-    ensemble_flops: f64,
     /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
     gradient: Option<GradModel>,
     kind: ModelKind,
@@ -146,10 +142,8 @@ struct Flops {
     per_row: (f64, f64),
     /// π.
     proposal: f64,
-    /// Every ensemble member other than F̂ together.
+    /// One row on an ensemble member other than F̂ (their mean; 0 without an ensemble).
     ensemble: f64,
-    /// Ensemble members, F̂ included (1 without an ensemble).
-    members: usize,
 }
 
 /// Rows on each network for one vehicle (`warm`: it sends its current gains) at budget `b`
@@ -158,7 +152,7 @@ fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize) -> Rows {
     let (screen, mut full) = b.rows_per_vehicle(warm, heads);
     let mut ensemble = 0;
     if b.selection == Selection::Pessimistic {
-        let n = taco_tuner::select::pessimistic_rows(warm, 1);
+        let n = taco_tuner::select::pessimistic_rows(warm);
         full += n;
         ensemble = n * members.saturating_sub(1);
     }
@@ -172,22 +166,12 @@ fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize) -> Rows {
 
 impl Flops {
     fn mflops(&self, r: &Rows) -> f64 {
-        let per_member = if self.members > 1 {
-            self.ensemble / (self.members - 1) as f64
-        } else {
-            0.0
-        };
         (r.screen as f64 * self.per_row.0
             + r.full as f64 * self.per_row.1
             + r.proposal as f64 * self.proposal
-            + r.ensemble as f64 * per_member)
+            + r.ensemble as f64 * self.ensemble)
             / 1e6
     }
-}
-
-/// MFLOPs per vehicle that sends its current gains, at budget `b`, with `heads` proposals.
-fn mflops_of(b: &SearchBudget, heads: usize, flops: &Flops) -> f64 {
-    flops.mflops(&rows_of(b, true, heads, flops.members))
 }
 
 /// A screening model must take the same inputs, give the same outputs and share the bounds.
@@ -319,10 +303,15 @@ impl Engine {
             ),
             None => (0.0, String::new()),
         };
-        let ensemble_flops: f64 = ensemble
-            .iter()
-            .map(|m| m.metadata().flops_per_row().unwrap_or(0.0))
-            .sum();
+        let ensemble_flops = if ensemble.is_empty() {
+            0.0
+        } else {
+            ensemble
+                .iter()
+                .map(|m| m.metadata().flops_per_row().unwrap_or(0.0))
+                .sum::<f64>()
+                / ensemble.len() as f64
+        };
         let ensemble: Vec<ModelPredictor> = ensemble.into_iter().map(ModelPredictor::new).collect();
         let heads = proposer.as_ref().map_or(0, Proposer::heads);
         let proposal_flops = proposer
@@ -395,9 +384,9 @@ impl Engine {
             per_row: flops_per_row,
             proposal: proposal_flops,
             ensemble: ensemble_flops,
-            members: 1 + ensemble.len(),
         };
-        let mflops = |b: &SearchBudget| mflops_of(b, heads, &flops);
+        let members = 1 + ensemble.len();
+        let mflops = |b: &SearchBudget| flops.mflops(&rows_of(b, true, heads, members));
         let budget_of = |m: SearchMode| {
             if m == mode {
                 default_budget
@@ -486,11 +475,9 @@ impl Engine {
             predictor,
             screen,
             proposer,
-            flops_per_row,
-            proposal_flops,
+            flops,
             ensemble,
             rule: PessimisticRule { kappa },
-            ensemble_flops,
             gradient,
             kind,
             bounds,
@@ -507,7 +494,7 @@ impl Engine {
 
     /// FLOPs per row of (the screening model, the model); 0 where unrecorded.
     pub fn flops_per_row(&self) -> (f64, f64) {
-        self.flops_per_row
+        self.flops.per_row
     }
 
     /// Rows per vehicle that sends its current gains on (F̂_s, F̂) at budget `b`.
@@ -517,16 +504,8 @@ impl Engine {
 
     /// MFLOPs per vehicle that sends its current gains at budget `b` (every network).
     pub fn mflops_per_vehicle(&self, b: &SearchBudget) -> f64 {
-        mflops_of(b, self.heads(), &self.flops())
-    }
-
-    fn flops(&self) -> Flops {
-        Flops {
-            per_row: self.flops_per_row,
-            proposal: self.proposal_flops,
-            ensemble: self.ensemble_flops,
-            members: 1 + self.ensemble.len(),
-        }
+        self.flops
+            .mflops(&rows_of(b, true, self.heads(), 1 + self.ensemble.len()))
     }
 
     pub fn limits(&self) -> &Limits {
@@ -669,10 +648,9 @@ impl Engine {
                     &choices,
                     &self.rule,
                 )?;
-                let on_full = rows / (1 + self.ensemble.len());
-                stats.rows_evaluated += on_full;
+                stats.rows_evaluated += rows;
                 stats.forward_passes += 1 + self.ensemble.len();
-                Ok((selected, stats, rows - on_full))
+                Ok((selected, stats, rows * self.ensemble.len()))
             }
         }
     }
@@ -719,7 +697,7 @@ impl Engine {
             screen_rows_evaluated: rows.screen,
             proposal_rows_evaluated: rows.proposal,
             ensemble_rows_evaluated: rows.ensemble,
-            predictor_mflops: self.flops().mflops(&rows),
+            predictor_mflops: self.flops.mflops(&rows),
             coalesced_requests: shared,
         }
     }
@@ -924,7 +902,7 @@ impl Engine {
         work.rows_evaluated += steps * adapted.evaluation_points;
         // The gradient graph costs about three forward passes per row (forward + backward).
         work.predictor_mflops +=
-            3.0 * (steps * adapted.evaluation_points) as f64 * self.flops_per_row.1 / 1e6;
+            3.0 * (steps * adapted.evaluation_points) as f64 * self.flops.per_row.1 / 1e6;
         work.compute = start.elapsed();
         work.coalesced_requests = 1;
         Ok(AdaptOutcome {

@@ -77,16 +77,16 @@ pub fn nominal_in(bounds: &GainBounds) -> [f64; NUM_GAINS] {
     std::array::from_fn(|k| g[k].clamp(bounds.0[k][0], bounds.0[k][1]))
 }
 
-/// Rows the pessimistic rule evaluates on each of `members` ensemble members (F̂ included) for
-/// a vehicle (`warm`: it sent its current gains).
-pub fn pessimistic_rows(warm: bool, members: usize) -> usize {
-    (2 + usize::from(warm)) * members
+/// Rows the pessimistic rule evaluates on each ensemble member (F̂ included) for a vehicle
+/// (`warm`: it sent its current gains).
+pub fn pessimistic_rows(warm: bool) -> usize {
+    2 + usize::from(warm)
 }
 
 /// [`Selection::Pessimistic`] over `choices` (the search's answers, one per query): the
 /// candidates of query i are its choice, its current gains (when sent) and the nominal gains,
 /// in that order (ties keep the earlier one); one batched pass per member. Returns the answers
-/// and the rows evaluated (all members). A candidate with a non-finite cost on any member never
+/// and the rows evaluated on each member. A candidate with a non-finite cost on any member never
 /// answers; if all do, the search's choice answers.
 pub fn pessimistic<P: BatchPredictor>(
     primary: &mut P,
@@ -186,7 +186,7 @@ pub fn pessimistic<P: BatchPredictor>(
             },
         })
         .collect::<Vec<_>>();
-    Ok((selected, n * (1 + others.len())))
+    Ok((selected, n))
 }
 
 #[cfg(test)]
@@ -277,7 +277,7 @@ mod tests {
         assert_eq!(s[0].answer, Answer::NominalGains);
         assert_eq!(s[0].selection, Selection::Pessimistic);
         assert_eq!(s[0].gains, nominal_in(&bounds));
-        assert_eq!(rows, pessimistic_rows(false, 3));
+        assert_eq!(rows, pessimistic_rows(false));
         // The reported prediction is F̂'s.
         assert!((s[0].cost - 0.1).abs() < 1e-6);
         let (mean, std) = s[0].ensemble.unwrap();
