@@ -20,9 +20,14 @@
 //! one flight at a time in effect: what it returns for a flight may depend only on that
 //! flight's state, reference, replan index and random stream, which keeps shards tiling.
 //!
+//! Airframes (`airframes`, issue #16): instead of the one `vehicle`, runs of
+//! `samples_per_airframe` consecutive samples each fly an airframe drawn from a weighted mixture
+//! of preset families ([`crate::airframes`]); `airframe.npy` records each sample's parameters.
+//!
 //! Determinism: sample `i` draws from its own RNG stream (seed, i) and its trajectory from the
 //! stream (seed, ⌊i / samples_per_trajectory⌋), so any index range — a shard — reproduces
-//! exactly the rows a single run would write there, whatever the thread count or block size.
+//! exactly the rows a single run would write there, whatever the thread count or block size;
+//! the airframe of run k comes from the stream (seed, k).
 //! Pure and I/O-free; [`crate::dataset`] writes the files.
 
 use std::ops::Range;
@@ -36,8 +41,9 @@ use serde::{Deserialize, Serialize};
 use taco_core::layout::{
     CONTROL_DT_S, HORIZON_STEPS, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, Lookahead, OBS_DIM,
 };
-use taco_core::{Gains, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
+use taco_core::{AIRFRAME_DIM, Gains, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
 
+use crate::airframes::AirframeSampling;
 use crate::batch::{BatchSim, VehicleSetup, VehicleStatus};
 use crate::dynamics::{Model, VehicleState};
 use crate::error::{FieldError, SimError};
@@ -103,7 +109,12 @@ pub struct DatagenConfig {
     pub horizon_steps: u64,
     pub dt_s: f64,
     pub lookahead_dt_s: f64,
+    /// The vehicle of every sample, or of none when `airframes` is set.
     pub vehicle: VehicleParams,
+    /// Airframes drawn per run of samples instead of the one `vehicle` (issue #16; module
+    /// docs); absent for a single-airframe dataset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub airframes: Option<AirframeSampling>,
 }
 
 fn one() -> u64 {
@@ -142,6 +153,7 @@ impl Default for DatagenConfig {
             dt_s: CONTROL_DT_S,
             lookahead_dt_s: LOOKAHEAD_DT_S,
             vehicle: VehicleParams::crazyflie(),
+            airframes: None,
         }
     }
 }
@@ -236,6 +248,10 @@ impl DatagenConfig {
             ));
         }
         self.sampler()?;
+        if let Some(a) = &self.airframes {
+            a.validate(self.gains_per_state)
+                .map_err(|e| e.under("airframes"))?;
+        }
         // What `Model::new` checks: the vehicle, then the control period.
         self.vehicle.validate().map_err(|e| e.under("vehicle"))?;
         if !(self.dt_s.is_finite() && self.dt_s > 0.0) {
@@ -285,9 +301,24 @@ pub struct SampleBlock {
     pub measures: Vec<[f32; NUM_MEASURES]>,
     pub crashed: Vec<u8>,
     pub traj_kind: Vec<u8>,
+    /// The airframe of each sample ([`taco_core::AIRFRAME_NAMES`]); empty unless the config
+    /// samples airframes.
+    pub airframe: Vec<[f32; AIRFRAME_DIM]>,
 }
 
 impl SampleBlock {
+    /// Appends `other`'s rows.
+    fn append(&mut self, mut other: SampleBlock) {
+        self.gains.append(&mut other.gains);
+        self.obs.append(&mut other.obs);
+        self.lookahead.append(&mut other.lookahead);
+        self.pos_err.append(&mut other.pos_err);
+        self.measures.append(&mut other.measures);
+        self.crashed.append(&mut other.crashed);
+        self.traj_kind.append(&mut other.traj_kind);
+        self.airframe.append(&mut other.airframe);
+    }
+
     pub fn len(&self) -> usize {
         self.gains.len()
     }
@@ -301,6 +332,19 @@ const TRAJ_SALT: u64 = 0x7ac0_7a1e_c70e_0001;
 const SAMPLE_SALT: u64 = 0x7ac0_5a3b_1e00_0002;
 const GAIN_SALT: u64 = 0x7ac0_9a17_0000_0003;
 const CLOSED_LOOP_SALT: u64 = 0x7ac0_c10d_0000_0004;
+const AIRFRAME_SALT: u64 = 0x7ac0_a1f2_0000_0005;
+
+/// The airframe of run `k` of `samples_per_airframe` samples (deterministic in (seed, k)).
+pub fn run_airframe(
+    cfg: &DatagenConfig,
+    sampling: &AirframeSampling,
+    k: u64,
+) -> Result<VehicleParams, SimError> {
+    let a = sampling
+        .sample(&mut stream(cfg.seed, AIRFRAME_SALT, k))
+        .map_err(|e| e.under("airframes"))?;
+    Ok(VehicleParams::from_airframe(&a))
+}
 
 fn stream(seed: u64, salt: u64, index: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ salt);
@@ -653,12 +697,50 @@ pub fn generate(cfg: &DatagenConfig, range: Range<u64>) -> Result<SampleBlock, S
 
 /// Generates the samples with indices in `range`, the closed-loop flights' gains picked by
 /// `policy`.
+///
+/// With `airframes`, the range is cut at the runs of `samples_per_airframe` and each part is
+/// generated with its run's airframe as the config's `vehicle` (what the policy sees), so a
+/// shard still reproduces the rows of a single run.
 pub fn generate_with<P: GainPolicy>(
     cfg: &DatagenConfig,
     range: Range<u64>,
     policy: &mut P,
 ) -> Result<SampleBlock, SimError> {
     cfg.validate()?;
+    let Some(sampling) = &cfg.airframes else {
+        return generate_one_airframe(cfg, range, policy);
+    };
+    let n = sampling.samples_per_airframe;
+    let mut out = SampleBlock::default();
+    let mut at = range.start;
+    while at < range.end {
+        let k = at / n;
+        let end = ((k + 1) * n).min(range.end);
+        let part_cfg = DatagenConfig {
+            vehicle: run_airframe(cfg, sampling, k)?,
+            airframes: None,
+            ..cfg.clone()
+        };
+        let mut part = generate_one_airframe(&part_cfg, at..end, policy)?;
+        let features = part_cfg
+            .vehicle
+            .airframe()
+            .expect("drawn from the airframe family")
+            .to_array()
+            .map(|v| v as f32);
+        part.airframe = vec![features; part.len()];
+        out.append(part);
+        at = end;
+    }
+    Ok(out)
+}
+
+/// [`generate_with`] for one vehicle, `cfg.vehicle` (validated by the caller).
+fn generate_one_airframe<P: GainPolicy>(
+    cfg: &DatagenConfig,
+    range: Range<u64>,
+    policy: &mut P,
+) -> Result<SampleBlock, SimError> {
     if range.is_empty() {
         return Ok(SampleBlock::default());
     }
@@ -746,6 +828,57 @@ pub fn query_lookahead(traj: &impl Trajectory, t_s: f64, pos_world_m: [f64; 3]) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sampled_airframes_tile_and_are_recorded() {
+        let mut sampling = AirframeSampling::default_mixture();
+        sampling.samples_per_airframe = 8;
+        let cfg = DatagenConfig {
+            seed: 5,
+            samples_per_trajectory: 4,
+            gains_per_state: 2,
+            closed_loop_fraction: 0.5,
+            airframes: Some(sampling.clone()),
+            ..Default::default()
+        };
+        let all = generate(&cfg, 0..48).unwrap();
+        let mut joined = generate(&cfg, 0..13).unwrap();
+        joined.append(generate(&cfg, 13..48).unwrap());
+        assert_eq!(all, joined);
+        assert_eq!(all.airframe.len(), 48);
+        // Runs of 8 share one airframe, consecutive runs differ; every one is in the bounds.
+        let bounds = sampling.bounds().unwrap();
+        for (k, run) in all.airframe.chunks(8).enumerate() {
+            assert!(run.iter().all(|a| a == &run[0]));
+            let a = run_airframe(&cfg, &sampling, k as u64)
+                .unwrap()
+                .airframe()
+                .unwrap();
+            bounds.check(&a).unwrap();
+            assert_eq!(run[0], a.to_array().map(|v| v as f32));
+        }
+        assert!(all.airframe.chunks(8).any(|r| r[0] != all.airframe[0]));
+        // Run 0's samples are exactly the single-airframe dataset of that vehicle.
+        let single = DatagenConfig {
+            vehicle: run_airframe(&cfg, &sampling, 0).unwrap(),
+            airframes: None,
+            ..cfg.clone()
+        };
+        let one = generate(&single, 0..8).unwrap();
+        assert_eq!(one.measures, all.measures[..8]);
+        assert!(one.airframe.is_empty());
+        let bad = DatagenConfig {
+            airframes: Some(AirframeSampling {
+                samples_per_airframe: 3,
+                ..sampling
+            }),
+            ..cfg
+        };
+        assert_eq!(
+            bad.validate().unwrap_err().field,
+            "airframes.samples_per_airframe"
+        );
+    }
 
     #[test]
     fn ranges_concatenate_to_the_whole() {

@@ -11,9 +11,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use taco_core::GAIN_NAMES;
 use taco_core::layout::{LOOKAHEAD_POINTS, OBS_DIM, OBS_NAMES, POS_ERR_NAMES};
 use taco_core::measures::{MEASURE_NAMES, NUM_MEASURES};
+use taco_core::{AIRFRAME_DIM, AIRFRAME_NAMES, GAIN_NAMES};
 
 use crate::datagen::{
     DatagenConfig, GainPolicy, RandomGains, SampleBlock, TrajKind, generate_with,
@@ -102,6 +102,7 @@ pub fn feature_layout() -> serde_json::Value {
         "crashed": "1 where the vehicle crashed (error > 5 m or non-finite state) within the horizon",
         "traj_kind": TrajKind::ALL.iter().map(|k| serde_json::to_value(k).unwrap()).collect::<Vec<_>>(),
         "quaternion_order": "x, y, z, w (world_from_body)",
+        "airframe": AIRFRAME_NAMES,
     })
 }
 
@@ -133,7 +134,12 @@ struct Writers {
     measures: NpyOut<f32>,
     crashed: NpyOut<u8>,
     traj_kind: NpyOut<u8>,
+    /// `airframe.npy`, only when the dataset samples airframes.
+    airframe: Option<NpyOut<f32>>,
 }
+
+/// The per-sample airframes of a dataset that samples them ([`AIRFRAME_NAMES`]).
+const AIRFRAME_FILE: (&str, &str) = ("airframe.npy", "<f4");
 
 const FILES: [(&str, &str); 7] = [
     ("gains.npy", "<f4"),
@@ -158,7 +164,7 @@ fn shapes(n: u64) -> [Vec<u64>; 7] {
 }
 
 impl Writers {
-    fn open(dir: &Path, n: u64) -> Result<Self, SimError> {
+    fn open(dir: &Path, n: u64, airframes: bool) -> Result<Self, SimError> {
         let s = shapes(n);
         Ok(Self {
             gains: open_npy(dir, FILES[0].0, &s[0])?,
@@ -168,6 +174,11 @@ impl Writers {
             measures: open_npy(dir, FILES[4].0, &s[4])?,
             crashed: open_npy(dir, FILES[5].0, &s[5])?,
             traj_kind: open_npy(dir, FILES[6].0, &s[6])?,
+            airframe: if airframes {
+                Some(open_npy(dir, AIRFRAME_FILE.0, &[n, AIRFRAME_DIM as u64])?)
+            } else {
+                None
+            },
         })
     }
 
@@ -194,7 +205,12 @@ impl Writers {
             .map_err(at(5))?;
         self.traj_kind
             .extend(b.traj_kind.iter().copied())
-            .map_err(at(6))
+            .map_err(at(6))?;
+        if let Some(w) = &mut self.airframe {
+            w.extend(b.airframe.iter().flatten().copied())
+                .map_err(|e| SimError::io(dir.join(AIRFRAME_FILE.0), e))?;
+        }
+        Ok(())
     }
 
     /// Finishes every file (the shape in each header is checked against the rows written).
@@ -206,7 +222,12 @@ impl Writers {
         self.pos_err.finish().map_err(at(3))?;
         self.measures.finish().map_err(at(4))?;
         self.crashed.finish().map_err(at(5))?;
-        self.traj_kind.finish().map_err(at(6))
+        self.traj_kind.finish().map_err(at(6))?;
+        if let Some(w) = self.airframe {
+            w.finish()
+                .map_err(|e| SimError::io(dir.join(AIRFRAME_FILE.0), e))?;
+        }
+        Ok(())
     }
 }
 
@@ -270,7 +291,8 @@ pub fn run_datagen_with<P: GainPolicy>(
     std::fs::create_dir_all(&job.out_dir).map_err(|e| SimError::io(&job.out_dir, e))?;
     let range = job.shard.range(job.samples_total);
     let n = range.end - range.start;
-    let mut writers = Writers::open(&job.out_dir, n)?;
+    let airframes = job.config.airframes.is_some();
+    let mut writers = Writers::open(&job.out_dir, n, airframes)?;
     let bar = if job.progress {
         indicatif::ProgressBar::new(n)
     } else {
@@ -304,13 +326,17 @@ pub fn run_datagen_with<P: GainPolicy>(
     let sh = shapes(n);
     let mut files = std::collections::BTreeMap::new();
     let mut all = Sha256::new();
-    for (k, (name, dtype)) in FILES.iter().enumerate() {
+    let listed = FILES
+        .iter()
+        .zip(sh)
+        .chain(airframes.then(|| (&AIRFRAME_FILE, vec![n, AIRFRAME_DIM as u64])));
+    for ((name, dtype), shape) in listed {
         let path = job.out_dir.join(name);
         files.insert(
             name.to_string(),
             FileEntry {
                 dtype: dtype.to_string(),
-                shape: sh[k].clone(),
+                shape,
                 sha256: sha256_file(&path).map_err(|e| SimError::io(&path, e))?,
             },
         );

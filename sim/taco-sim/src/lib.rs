@@ -1,5 +1,6 @@
 //! taco-sim: a batched quadrotor simulator faithful to RotorPy (Crazyflie 2.0), the geometric
 //! SE(3) controller, reference trajectories and the TACO performance measures.
+pub mod airframes;
 pub mod batch;
 pub mod bench;
 pub mod control;

@@ -5,6 +5,7 @@
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 use taco_core::FieldError;
+use taco_core::airframe::{self, Airframe};
 
 /// Standard gravity used by RotorPy, m/s².
 pub const GRAVITY_M_S2: f64 = 9.81;
@@ -46,41 +47,91 @@ pub struct VehicleParams {
 impl VehicleParams {
     /// Crazyflie 2.0 as in RotorPy v2.0.x, the release TACO was built on (τ_m = 5 ms).
     pub fn crazyflie() -> Self {
-        let a = 0.043 / std::f64::consts::SQRT_2;
-        Self {
-            mass_kg: 0.03,
-            inertia_body_kg_m2: [1.43e-5, 1.43e-5, 2.89e-5],
-            rotor_pos_body_m: [[a, a, 0.0], [a, -a, 0.0], [-a, -a, 0.0], [-a, a, 0.0]],
-            rotor_dir: [1.0, -1.0, 1.0, -1.0],
-            k_eta: 2.3e-8,
-            k_m: 7.8e-10,
-            k_d: 1.02506e-6,
-            k_z: 7.553e-7,
-            k_h: 0.0,
-            k_flap: 0.0,
-            c_d_body: [0.0; 3],
-            tau_m_s: 0.005,
-            rotor_speed_min_rad_s: 0.0,
-            rotor_speed_max_rad_s: 2500.0,
-            aero: true,
-        }
+        Self::from_airframe(&airframe::CRAZYFLIE)
     }
 
     /// Crazyflie 2.0 with RotorPy 3.0's slower motor (τ_m = 72 ms).
     pub fn crazyflie_rotorpy3() -> Self {
+        Self::from_airframe(&airframe::CRAZYFLIE_ROTORPY3)
+    }
+
+    /// Crazyflie Brushless with propeller guards (RotorPy 3.0; golden trace in
+    /// `shared/reference/rotorpy-airframes/`): 44 g, 50 ms motors.
+    pub fn crazyflie_brushless() -> Self {
+        Self::from_airframe(&airframe::CRAZYFLIE_BRUSHLESS)
+    }
+
+    /// AscTec Hummingbird (RotorPy 3.0; golden trace in `shared/reference/rotorpy-airframes/`):
+    /// 0.5 kg, 0.17 m arms, translational lift and parasitic drag.
+    pub fn hummingbird() -> Self {
+        Self::from_airframe(&airframe::HUMMINGBIRD)
+    }
+
+    /// Looks a preset up by name (one of [`taco_core::airframe::PRESETS`]).
+    pub fn preset(name: &str) -> Option<Self> {
+        airframe::preset(name).map(|a| Self::from_airframe(&a))
+    }
+
+    /// The X quadrotor of an airframe (the layout of [`taco_core::airframe`]: rotors on the
+    /// diagonals, yaw directions +1, −1, +1, −1), aerodynamics on, no blade flapping, rotor
+    /// speeds from 0.
+    pub fn from_airframe(a: &Airframe) -> Self {
+        let d = a.arm_length_m / std::f64::consts::SQRT_2;
         Self {
-            tau_m_s: 0.072,
-            ..Self::crazyflie()
+            mass_kg: a.mass_kg,
+            inertia_body_kg_m2: [a.ixx_kg_m2, a.iyy_kg_m2, a.izz_kg_m2],
+            rotor_pos_body_m: [[d, d, 0.0], [d, -d, 0.0], [-d, -d, 0.0], [-d, d, 0.0]],
+            rotor_dir: [1.0, -1.0, 1.0, -1.0],
+            k_eta: a.k_eta_n_s2,
+            k_m: a.k_m_n_m_s2,
+            k_d: a.k_d_kg,
+            k_z: a.k_z_kg,
+            k_h: a.k_h_kg_m,
+            k_flap: 0.0,
+            c_d_body: [a.c_dx_n_s2_m2, a.c_dy_n_s2_m2, a.c_dz_n_s2_m2],
+            tau_m_s: a.tau_m_s,
+            rotor_speed_min_rad_s: 0.0,
+            rotor_speed_max_rad_s: a.rotor_speed_max_rad_s,
+            aero: true,
         }
     }
 
-    /// Looks a preset up by name (`crazyflie`, `crazyflie-rotorpy3`).
-    pub fn preset(name: &str) -> Option<Self> {
-        match name {
-            "crazyflie" | "crazyflie2" | "cf2" => Some(Self::crazyflie()),
-            "crazyflie-rotorpy3" | "crazyflie_rotorpy3" => Some(Self::crazyflie_rotorpy3()),
-            _ => None,
-        }
+    /// The airframe parameters of this vehicle, `None` if it is not of the airframe family
+    /// (another rotor layout or directions, blade flapping, a minimum rotor speed, aerodynamics
+    /// off).
+    pub fn airframe(&self) -> Option<Airframe> {
+        let [x, y, _] = self.rotor_pos_body_m[0];
+        let arm = x.hypot(y);
+        let a = Airframe {
+            mass_kg: self.mass_kg,
+            ixx_kg_m2: self.inertia_body_kg_m2[0],
+            iyy_kg_m2: self.inertia_body_kg_m2[1],
+            izz_kg_m2: self.inertia_body_kg_m2[2],
+            arm_length_m: arm,
+            k_eta_n_s2: self.k_eta,
+            k_m_n_m_s2: self.k_m,
+            k_d_kg: self.k_d,
+            k_z_kg: self.k_z,
+            k_h_kg_m: self.k_h,
+            c_dx_n_s2_m2: self.c_d_body[0],
+            c_dy_n_s2_m2: self.c_d_body[1],
+            c_dz_n_s2_m2: self.c_d_body[2],
+            tau_m_s: self.tau_m_s,
+            rotor_speed_max_rad_s: self.rotor_speed_max_rad_s,
+        };
+        let x_layout = Self::from_airframe(&a);
+        let same_layout = self
+            .rotor_pos_body_m
+            .iter()
+            .flatten()
+            .zip(x_layout.rotor_pos_body_m.iter().flatten())
+            .all(|(u, v)| (u - v).abs() <= 1e-12 * arm);
+        (same_layout
+            && self.rotor_dir == x_layout.rotor_dir
+            && self.k_flap == 0.0
+            && self.rotor_speed_min_rad_s == 0.0
+            && self.aero)
+            .then_some(a)
     }
 
     /// Rotor speed at which the four rotors carry the weight, rad/s (1788.55 for the CF 2.0).
@@ -203,6 +254,72 @@ mod tests {
         let p = VehicleParams::crazyflie();
         assert!((p.hover_rotor_speed_rad_s() - 1788.55).abs() < 0.01);
         p.validate().unwrap();
+    }
+
+    #[test]
+    fn airframes_round_trip_and_the_crazyflie_is_unchanged() {
+        // The Crazyflie 2.0 exactly as it was written out before the airframe family (its
+        // golden traces and every dataset depend on these bits).
+        let a = 0.043 / std::f64::consts::SQRT_2;
+        let cf = VehicleParams::crazyflie();
+        assert_eq!(
+            cf.rotor_pos_body_m,
+            [[a, a, 0.0], [a, -a, 0.0], [-a, -a, 0.0], [-a, a, 0.0]]
+        );
+        assert_eq!(cf.inertia_body_kg_m2, [1.43e-5, 1.43e-5, 2.89e-5]);
+        assert_eq!(
+            (cf.k_eta, cf.k_d, cf.k_z, cf.tau_m_s),
+            (2.3e-8, 1.02506e-6, 7.553e-7, 0.005)
+        );
+        for (name, _) in airframe::PRESETS {
+            let p = VehicleParams::preset(name).unwrap();
+            let back = VehicleParams::from_airframe(&p.airframe().unwrap());
+            assert_eq!(back.rotor_dir, p.rotor_dir);
+            for (u, v) in back
+                .rotor_pos_body_m
+                .iter()
+                .flatten()
+                .zip(p.rotor_pos_body_m.iter().flatten())
+            {
+                assert!((u - v).abs() < 1e-15, "{name}");
+            }
+        }
+        let mut odd = VehicleParams::crazyflie();
+        odd.rotor_dir = [1.0, 1.0, -1.0, -1.0];
+        assert!(odd.airframe().is_none());
+        let mut plus = VehicleParams::crazyflie();
+        plus.rotor_pos_body_m = [
+            [0.043, 0.0, 0.0],
+            [0.0, -0.043, 0.0],
+            [-0.043, 0.0, 0.0],
+            [0.0, 0.043, 0.0],
+        ];
+        assert!(plus.airframe().is_none());
+    }
+
+    #[test]
+    fn every_preset_hovers_within_its_rotor_limits() {
+        // Hover rotor speeds from T = 4 k_eta Ω² = m g: RotorPy's hummingbird hovers at
+        // 469.2 rad/s (the golden scenario's initial rotor speeds).
+        for (name, _) in airframe::PRESETS {
+            let p = VehicleParams::preset(name).unwrap();
+            p.validate().unwrap();
+            let w = p.hover_rotor_speed_rad_s();
+            assert!(w < 0.8 * p.rotor_speed_max_rad_s, "{name}: hover at {w}");
+            let (t, m) = p.thrust_moment_from_rotor_speeds([w; 4]);
+            assert!(
+                (t - p.mass_kg * GRAVITY_M_S2).abs() < 1e-12 * t.max(1.0),
+                "{name}"
+            );
+            assert!(m.iter().all(|v| v.abs() < 1e-15), "{name}: {m:?}");
+        }
+        let hb = VehicleParams::hummingbird().hover_rotor_speed_rad_s();
+        assert!((hb - 469.2).abs() < 0.1, "{hb}");
+        assert_eq!(
+            VehicleParams::preset("crazyflie_brushless"),
+            VehicleParams::preset("crazyflie-brushless")
+        );
+        assert!(VehicleParams::preset("typhoon").is_none());
     }
 
     #[test]

@@ -1,26 +1,31 @@
-//! Golden test: every scenario in `shared/reference/rotorpy/` (or `$TACO_REFERENCE_DIR`) is
-//! rolled out and compared row by row with RotorPy's trace: position within 5 mm, reference
-//! position and velocity within 1e-6 m (m/s).
+//! Golden test: every scenario in `shared/reference/rotorpy/` (or `$TACO_REFERENCE_DIR`) and in
+//! `shared/reference/rotorpy-airframes/` (the Hummingbird and Crazyflie Brushless presets; or
+//! `$TACO_AIRFRAMES_REFERENCE_DIR`) is rolled out and compared row by row with RotorPy's trace:
+//! position within 5 mm, reference position and velocity within 1e-6 m (m/s).
 
 use std::path::PathBuf;
 
 use taco_sim::scenario::{Scenario, TRACE_COLUMNS};
 
 fn reference_dir() -> PathBuf {
-    if let Ok(d) = std::env::var("TACO_REFERENCE_DIR") {
+    shared_reference("TACO_REFERENCE_DIR", "rotorpy")
+}
+
+fn shared_reference(env: &str, name: &str) -> PathBuf {
+    if let Ok(d) = std::env::var(env) {
         return PathBuf::from(d);
     }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     for cand in [
-        root.join("shared/reference/rotorpy"),
-        root.join("../shared/reference/rotorpy"),
+        root.join("shared/reference").join(name),
+        root.join("../shared/reference").join(name),
     ] {
         if cand.is_dir() {
             return cand;
         }
     }
     panic!(
-        "RotorPy reference traces not found: set TACO_REFERENCE_DIR or place shared/ beside the repository"
+        "RotorPy reference traces `{name}` not found: set {env} or place shared/ beside the repository"
     );
 }
 
@@ -40,9 +45,20 @@ fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
 
 #[test]
 fn reproduces_every_rotorpy_trace() {
-    let dir = reference_dir();
+    reproduces_every_trace_in(&reference_dir(), 3);
+}
+
+#[test]
+fn reproduces_every_rotorpy_airframe_trace() {
+    reproduces_every_trace_in(
+        &shared_reference("TACO_AIRFRAMES_REFERENCE_DIR", "rotorpy-airframes"),
+        2,
+    );
+}
+
+fn reproduces_every_trace_in(dir: &std::path::Path, min_scenarios: usize) {
     let mut n = 0;
-    let mut scenarios: Vec<_> = std::fs::read_dir(&dir)
+    let mut scenarios: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
         .collect();
@@ -81,14 +97,15 @@ fn reproduces_every_rotorpy_trace() {
         n += 1;
     }
     assert!(
-        n >= 3,
-        "expected at least 3 reference scenarios in {}, found {n}",
+        n >= min_scenarios,
+        "expected at least {min_scenarios} reference scenarios in {}, found {n}",
         dir.display()
     );
 }
 
 /// Scenarios harsher than the three reference ones (fast MinSnap, stiff and soft gains, large
-/// initial attitude and rate errors, RotorPy 3.0's slow motor, a Lissajous): the default
+/// initial attitude and rate errors, RotorPy 3.0's slow motor, a Lissajous, the Hummingbird and
+/// the Crazyflie Brushless): the default
 /// integrator must agree with a converged solution (RK4, 16 substeps, which is what RotorPy's
 /// rtol-1e-10 traces are) within half the 5 mm budget, so that other scenarios of the reference
 /// schema reproduce RotorPy too. Measured: 0.34, 0.11, 0.04 and 1.7 mm.
@@ -101,7 +118,7 @@ fn default_integrator_is_converged_on_harsh_scenarios() {
     let base = r#"{"name": "NAME", "vehicle": {"preset": "PRESET", "tau_m": TAU}, "dt": 0.01, "duration": 6.0,
         "gains": {"kp": KP, "kv": KV, "kR": KR, "kOmega": KW},
         "initial_state": {"position": P0, "velocity": [0.5, -0.3, 0.2], "quat_xyzw": Q0,
-                          "body_rates": W0, "rotor_speeds": [1500, 2000, 1700, 1900]},
+                          "body_rates": W0, "rotor_speeds": ROTORS},
         "trajectory": TRAJ}"#;
     let q30 = "[0.2588190451, 0, 0, 0.9659258263]";
     let fast = r#"{"type": "minsnap", "waypoints": [[0,0,1],[1.5,1,1.3],[3,-0.5,0.8],[1,-2,1.6],[-0.5,-0.5,1]], "v_avg": 2.5}"#;
@@ -148,6 +165,32 @@ fn default_integrator_is_converged_on_harsh_scenarios() {
             liss,
         ),
         (
+            "hummingbird_fast",
+            "hummingbird",
+            "0.005",
+            "[10, 10, 20]",
+            "[5, 5, 9]",
+            "544",
+            "46.64",
+            "[0,0,1]",
+            q30,
+            "[2, -1, 0.5]",
+            fast,
+        ),
+        (
+            "brushless_circle_stiff",
+            "crazyflie_brushless",
+            "0.05",
+            "[15, 15, 25]",
+            "[6, 6, 10]",
+            "450",
+            "45",
+            "[1.2,0,1]",
+            q30,
+            "[3, 3, -2]",
+            circle,
+        ),
+        (
             "circle_rates",
             "crazyflie",
             "0.005",
@@ -173,7 +216,14 @@ fn default_integrator_is_converged_on_harsh_scenarios() {
             .replace("P0", p0)
             .replace("Q0", q0)
             .replace("W0", w0)
-            .replace("TRAJ", traj);
+            .replace("TRAJ", traj)
+            .replace(
+                "ROTORS",
+                match preset {
+                    "hummingbird" => "[420, 500, 450, 480]",
+                    _ => "[1500, 2000, 1700, 1900]",
+                },
+            );
         let sc = Scenario::from_json(&text).unwrap();
         let traj = Arc::new(sc.build_trajectory().unwrap());
         let fine = Model::new(sc.params().unwrap(), sc.dt, 16)

@@ -4,8 +4,10 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use taco_sim::airframes::AirframeSampling;
 use taco_sim::datagen::DatagenConfig;
 use taco_sim::dataset::{DatagenJob, Shard, read_config, run_datagen};
+use taco_sim::params::VehicleParams;
 
 use crate::args::parse_bounds;
 
@@ -41,6 +43,15 @@ pub struct DatagenArgs {
     /// gains instead of perturbations of the reference (0–1; see taco_sim::datagen).
     #[arg(long)]
     closed_loop_fraction: Option<f64>,
+    /// The one vehicle of the dataset, a preset: crazyflie, crazyflie-rotorpy3,
+    /// crazyflie-brushless or hummingbird.
+    #[arg(long, conflicts_with = "airframes")]
+    preset: Option<String>,
+    /// Draw an airframe per run of samples instead (issue #16): `default` for the documented
+    /// mixture (taco_sim::airframes, models/README.md) or a JSON file with an airframe
+    /// sampling ({samples_per_airframe, families: [...]}).
+    #[arg(long)]
+    airframes: Option<String>,
     /// Samples simulated at once.
     #[arg(long, default_value_t = 65_536)]
     block: u64,
@@ -65,6 +76,25 @@ impl DatagenArgs {
         }
         if let Some(f) = self.closed_loop_fraction {
             cfg.closed_loop_fraction = f;
+        }
+        if let Some(name) = &self.preset {
+            cfg.vehicle = VehicleParams::preset(name).with_context(|| {
+                format!(
+                    "--preset: unknown preset `{name}` (known: {})",
+                    taco_core::airframe::PRESETS.map(|(n, _)| n).join(", ")
+                )
+            })?;
+        }
+        match self.airframes.as_deref() {
+            None => {}
+            Some("default") => cfg.airframes = Some(AirframeSampling::default_mixture()),
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("--airframes: reading {path}"))?;
+                let sampling: AirframeSampling = serde_json::from_str(&text)
+                    .with_context(|| format!("--airframes: {path} is not an airframe sampling"))?;
+                cfg.airframes = Some(sampling);
+            }
         }
         if let Some(k) = self.gains_per_state {
             cfg.gains_per_state = k;
