@@ -36,11 +36,49 @@ MEASURE_UNITS = ["m", "m", "m", "m/s", "rad/s", "N", "N*m", "m"]
 LOOKAHEAD_POINTS = 21
 TAU_NAMES = [f"tau{k}_{a}" for k in range(LOOKAHEAD_POINTS) for a in "xyz"]  # k-major
 
-#: Input layout of each model variant: gains, observation, then the reference information.
+# taco_core::AIRFRAME_NAMES: an X quadrotor's parameters (issue #16), the unit is the suffix.
+AIRFRAME_NAMES = [
+    "mass_kg", "ixx_kg_m2", "iyy_kg_m2", "izz_kg_m2", "arm_length_m", "k_eta_n_s2",
+    "k_m_n_m_s2", "k_d_kg", "k_z_kg", "k_h_kg_m", "c_dx_n_s2_m2", "c_dy_n_s2_m2",
+    "c_dz_n_s2_m2", "tau_m_s", "rotor_speed_max_rad_s",
+]
+#: Airframe inputs the model takes the log of (the others may be 0: lift and parasitic drag).
+AIRFRAME_LOG_INPUTS = [n not in ("k_h_kg_m", "c_dx_n_s2_m2", "c_dy_n_s2_m2", "c_dz_n_s2_m2")
+                       for n in AIRFRAME_NAMES]
+
+#: Input layout of each model variant: gains, observation, then the reference information
+#: (and, for the multi-airframe model, the airframe).
 INPUT_LAYOUTS = {
     "full": GAIN_NAMES + OBS_NAMES + TAU_NAMES,  # 8 + 10 + 63 = 81
     "notraj": GAIN_NAMES + OBS_NAMES + POS_ERR_NAMES,  # 8 + 10 + 3 = 21
+    "full_airframe": GAIN_NAMES + OBS_NAMES + TAU_NAMES + AIRFRAME_NAMES,  # 81 + 15 = 96
 }
+
+
+def input_log_mask(variant: str) -> list[bool] | None:
+    """Which inputs of `variant` the model takes the log of (None: none)."""
+    if variant != "full_airframe":
+        return None
+    return [False] * len(INPUT_LAYOUTS["full"]) + AIRFRAME_LOG_INPUTS
+
+
+def vehicle_airframe(vehicle: dict, where: str) -> np.ndarray:
+    """The airframe parameters (AIRFRAME_NAMES order) of a manifest's `config.vehicle`
+    (taco_sim::params::VehicleParams), for a single-airframe dataset; it must be of the X family
+    (taco_sim::params::VehicleParams::airframe)."""
+    pos = np.asarray(vehicle["rotor_pos_body_m"], dtype=np.float64)
+    arm = float(np.hypot(pos[0, 0], pos[0, 1]))
+    d = arm / np.sqrt(2.0)
+    x_layout = np.array([[d, d, 0], [d, -d, 0], [-d, -d, 0], [-d, d, 0]])
+    if (np.abs(pos - x_layout).max() > 1e-12 * arm or list(vehicle["rotor_dir"]) != [1, -1, 1, -1]
+            or vehicle.get("k_flap", 0) != 0 or vehicle.get("rotor_speed_min_rad_s", 0) != 0
+            or not vehicle.get("aero", True)):
+        raise DatasetError(f"{where}: config.vehicle is not of the X airframe family")
+    inertia = vehicle["inertia_body_kg_m2"]
+    cd = vehicle["c_d_body"]
+    return np.array([vehicle["mass_kg"], *inertia, arm, vehicle["k_eta"], vehicle["k_m"],
+                     vehicle["k_d"], vehicle["k_z"], vehicle["k_h"], *cd, vehicle["tau_m_s"],
+                     vehicle["rotor_speed_max_rad_s"]], dtype=np.float64)
 
 #: Expected (dtype, trailing shape) of every file; the leading dimension is the sample count.
 FILE_SPECS = {
@@ -52,6 +90,8 @@ FILE_SPECS = {
     "crashed.npy": ("|u1", ()),
     "traj_kind.npy": ("|u1", ()),
 }
+#: Written by datasets that sample airframes (`taco-sim datagen --airframes`).
+AIRFRAME_FILE = ("airframe.npy", "<f4", (len(AIRFRAME_NAMES),))
 
 CRASH_TARGET_RULE = (
     "Targets of crashed samples (crashed.npy == 1) are replaced, for every measure, by the "
@@ -138,7 +178,10 @@ def load_dataset(path: str, variant: str, verify_sha256: bool = True,
     n = manifest.get("samples")
     files = manifest.get("files", {})
     arrays = {}
-    for name, (dtype, tail) in FILE_SPECS.items():
+    specs = dict(FILE_SPECS)
+    if variant == "full_airframe" and AIRFRAME_FILE[0] in files:
+        specs[AIRFRAME_FILE[0]] = AIRFRAME_FILE[1:]
+    for name, (dtype, tail) in specs.items():
         fpath = os.path.join(path, name)
         entry = files.get(name)
         if entry is None:
@@ -159,11 +202,18 @@ def load_dataset(path: str, variant: str, verify_sha256: bool = True,
     m = n if limit is None else min(int(limit), n)
     g = np.asarray(arrays["gains.npy"][:m])
     o = np.asarray(arrays["obs.npy"][:m])
-    if variant == "full":
-        ref = np.asarray(arrays["lookahead.npy"][:m]).reshape(m, 3 * LOOKAHEAD_POINTS)
+    parts = [g, o]
+    if variant in ("full", "full_airframe"):
+        parts.append(np.asarray(arrays["lookahead.npy"][:m]).reshape(m, 3 * LOOKAHEAD_POINTS))
     else:
-        ref = np.asarray(arrays["pos_err.npy"][:m])
-    x = np.ascontiguousarray(np.concatenate([g, o, ref], axis=1), dtype=np.float32)
+        parts.append(np.asarray(arrays["pos_err.npy"][:m]))
+    if variant == "full_airframe":
+        if AIRFRAME_FILE[0] in arrays:
+            parts.append(np.asarray(arrays[AIRFRAME_FILE[0]][:m]))
+        else:  # a single-airframe dataset: its one vehicle on every row
+            one = vehicle_airframe(manifest["config"]["vehicle"], path).astype(np.float32)
+            parts.append(np.broadcast_to(one, (m, len(one))))
+    x = np.ascontiguousarray(np.concatenate(parts, axis=1), dtype=np.float32)
     measures = np.asarray(arrays["measures.npy"][:m], dtype=np.float32)
     if not (np.isfinite(x).all() and np.isfinite(measures).all()):
         raise DatasetError(f"{path}: non-finite values in the inputs or measures")

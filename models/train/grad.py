@@ -120,7 +120,8 @@ def taco_mlp_from_state(state: dict) -> TacoMLP:
     lin = sorted({int(k.split(".")[1]) for k in arr if k.startswith("net.")})
     hidden = [arr[f"net.{i}.weight"].shape[0] for i in lin[:-1]]
     n_out = arr[f"net.{lin[-1]}.weight"].shape[0]
-    model = TacoMLP(*(arr[k] for k in BUFFERS), hidden=hidden, n_out=n_out)
+    model = TacoMLP(*(arr[k] for k in BUFFERS), hidden=hidden, n_out=n_out,
+                    x_log_mask=arr.get("x_log_mask"))
     sd = model.state_dict()
     if set(sd) != set(arr):
         raise KeyError(f"tensor names {sorted(arr)} do not match TacoMLP's {sorted(sd)}")

@@ -74,14 +74,35 @@ class TargetTransform:
                 "output_max": self.c_max.tolist()}
 
 
+#: Floor of the inputs the model takes the log of (`x_log_mask`): a 0 drag term stays finite.
+LOG_INPUT_FLOOR = 1e-12
+
+
+def log_inputs(x: np.ndarray, x_log_mask) -> np.ndarray:
+    """The inputs as the network's standardisation sees them: log of the `x_log_mask` columns
+    (the multi-airframe model's positive airframe parameters, spanning orders of magnitude)."""
+    if x_log_mask is None or not np.any(x_log_mask):
+        return x
+    x = np.array(x, dtype=np.float64)
+    m = np.asarray(x_log_mask, dtype=bool)
+    x[:, m] = np.log(np.maximum(x[:, m], LOG_INPUT_FLOOR))
+    return x
+
+
 class TacoMLP(nn.Module):
-    """MLP with ReLU hidden layers; raw x in, physical c out."""
+    """MLP with ReLU hidden layers; raw x in, physical c out. With `x_log_mask`, the masked
+    inputs enter as their log (before the standardisation, whose statistics are of the log)."""
 
     def __init__(self, x_mean, x_std, y_mean, y_std, log_mask, shift, y_cap, c_min, c_max,
-                 hidden=HIDDEN, n_out: int = 8):
+                 hidden=HIDDEN, n_out: int = 8, x_log_mask=None):
         super().__init__()
         d_in = len(x_mean)
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        if x_log_mask is not None and np.any(x_log_mask):
+            self.register_buffer("x_log_mask",
+                                 torch.as_tensor(np.asarray(x_log_mask, dtype=bool)))
+        else:
+            self.x_log_mask = None
         self.register_buffer("x_mean", f32(x_mean))
         self.register_buffer("x_std", f32(x_std))
         self.register_buffer("y_mean", f32(y_mean))
@@ -101,6 +122,8 @@ class TacoMLP(nn.Module):
 
     def normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Standardised prediction z (the training space)."""
+        if self.x_log_mask is not None:
+            x = torch.where(self.x_log_mask, torch.log(torch.clamp(x, min=LOG_INPUT_FLOOR)), x)
         return self.net((x - self.x_mean) / self.x_std)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -115,18 +138,84 @@ def model_from_state_dict(sd: dict) -> TacoMLP:
     hidden = [sd[f"net.{2 * i}.weight"].shape[0] for i in range(len(HIDDEN))]
     n = lambda k: sd[k].numpy()  # noqa: E731
     m = TacoMLP(n("x_mean"), n("x_std"), n("y_mean"), n("y_std"), n("log_mask"), n("shift"),
-                n("y_cap"), n("c_min"), n("c_max"), hidden=hidden, n_out=sd["y_mean"].shape[0])
+                n("y_cap"), n("c_min"), n("c_max"), hidden=hidden, n_out=sd["y_mean"].shape[0],
+                x_log_mask=n("x_log_mask") if "x_log_mask" in sd else None)
     m.load_state_dict(sd)
     return m
 
 
-def build_model(x_train: np.ndarray, c_train: np.ndarray, transform: TargetTransform) -> TacoMLP:
+def input_stats(x_train: np.ndarray, x_log_mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the (log-masked) inputs; constant features pass through unscaled."""
+    xs = log_inputs(x_train, x_log_mask)
+    x_mean = xs.mean(axis=0, dtype=np.float64)
+    x_std = xs.std(axis=0, dtype=np.float64)
+    return x_mean, np.where(x_std < 1e-6, 1.0, x_std)
+
+
+def expand_inputs(model: TacoMLP, x_train: np.ndarray, x_log_mask) -> TacoMLP:
+    """`model` with inputs appended (the columns of `x_train` beyond the model's): their
+    standardisation from the training set and zero first-layer weights, so the expanded model
+    predicts exactly what `model` does until training gives the new inputs weight (a warm
+    start of the multi-airframe model from the single-airframe one)."""
+    d_old, d_new = model.d_in, x_train.shape[1]
+    if d_new <= d_old:
+        raise ValueError(f"expand_inputs: {d_new} columns, the model already takes {d_old}")
+    mask = np.asarray(x_log_mask if x_log_mask is not None else np.zeros(d_new, bool), bool)
+    if mask[:d_old].any():
+        raise ValueError("expand_inputs: only the new inputs may be log-transformed")
+    mean_new, std_new = input_stats(x_train[:, d_old:], mask[d_old:])
+    b = {k: v.detach().numpy() for k, v in model.state_dict().items()}
+    out = TacoMLP(np.concatenate([b["x_mean"], mean_new]), np.concatenate([b["x_std"], std_new]),
+                  b["y_mean"], b["y_std"], b["log_mask"], b["shift"], b["y_cap"], b["c_min"],
+                  b["c_max"], hidden=model.hidden, n_out=model.n_out, x_log_mask=mask)
+    sd = out.state_dict()
+    for k, v in model.state_dict().items():
+        if k.startswith("net."):
+            sd[k] = v.clone()
+    w0 = model.net[0].weight.detach()
+    sd["net.0.weight"] = torch.cat([w0, torch.zeros(w0.shape[0], d_new - d_old)], dim=1)
+    out.load_state_dict(sd)
+    return out
+
+
+def widen_output_range(model: TacoMLP, c_lo: np.ndarray, c_hi: np.ndarray) -> None:
+    """Widens the model's output clamp [c_min, c_max] (and the cap y_cap of its log outputs) to
+    hold [c_lo, c_hi] as well; the transform's log mask and shifts stay."""
+    with torch.no_grad():
+        lo = np.minimum(model.c_min.double().numpy(), c_lo)
+        hi = np.maximum(model.c_max.double().numpy(), c_hi)
+        mask = model.log_mask.numpy().astype(bool)
+        cap = np.where(mask, np.log(np.maximum(hi + model.shift.double().numpy(), 1e-30)), 0.0)
+        model.c_min.copy_(torch.as_tensor(lo, dtype=torch.float32))
+        model.c_max.copy_(torch.as_tensor(hi, dtype=torch.float32))
+        model.y_cap.copy_(torch.as_tensor(cap, dtype=torch.float32))
+
+
+def restandardise_outputs(model: TacoMLP, y_train: np.ndarray) -> None:
+    """Moves the model's output standardisation to the mean and std of `y_train` (transformed
+    targets) and rescales its last layer so that every prediction stays the same: z' = (z σ + μ
+    − μ') / σ'. For a warm start on data whose measures span another range (the larger
+    airframes' thrust and moments), which would otherwise sit hundreds of σ out."""
+    mu = y_train.mean(axis=0)
+    sd = y_train.std(axis=0)
+    sd = np.where(sd < 1e-12, 1.0, sd)
+    with torch.no_grad():
+        mu_old, sd_old = model.y_mean.double(), model.y_std.double()
+        mu_t, sd_t = torch.as_tensor(mu), torch.as_tensor(sd)
+        last = model.net[-1]
+        scale = (sd_old / sd_t)
+        last.weight.copy_((last.weight.double() * scale[:, None]).float())
+        last.bias.copy_(((last.bias.double() * sd_old + mu_old - mu_t) / sd_t).float())
+        model.y_mean.copy_(mu_t.float())
+        model.y_std.copy_(sd_t.float())
+
+
+def build_model(x_train: np.ndarray, c_train: np.ndarray, transform: TargetTransform,
+                x_log_mask=None) -> TacoMLP:
     """A fresh model whose normalisation statistics come from the training set."""
-    x_mean = x_train.mean(axis=0, dtype=np.float64)
-    x_std = x_train.std(axis=0, dtype=np.float64)
-    x_std = np.where(x_std < 1e-6, 1.0, x_std)  # constant features pass through unscaled
+    x_mean, x_std = input_stats(x_train, x_log_mask)
     y = transform(c_train)
     y_mean, y_std = y.mean(axis=0), y.std(axis=0)
     y_std = np.where(y_std < 1e-12, 1.0, y_std)
     return TacoMLP(x_mean, x_std, y_mean, y_std, transform.log_mask, transform.shift,
-                   transform.y_cap, transform.c_min, transform.c_max)
+                   transform.y_cap, transform.c_min, transform.c_max, x_log_mask=x_log_mask)

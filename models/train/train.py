@@ -9,7 +9,9 @@ Example (from the repository root):
 Writes, with --out: <out>/<model>.onnx, <out>/<model>.json (metadata),
 <out>/fixtures/<model>_parity.json and <out>/plots/<model>_*.png. Always writes
 <run-dir>/summary.json (history + metrics) and <run-dir>/checkpoint.pt (re-export without
-retraining: --resume <run-dir>/checkpoint.pt --epochs 0).
+retraining: --resume <run-dir>/checkpoint.pt --epochs 0). After every epoch it writes
+<run-dir>/partial.pt; `--continue` with the same command resumes an interrupted run from there
+(weights, optimizer, LR schedule position, shuffling stream and history).
 
 Warm start (`--init-from CKPT`): fine-tune a trained model on another dataset (e.g. the
 closed-loop states of `taco-sim datagen --closed-loop-fraction`). The model keeps its
@@ -34,8 +36,8 @@ import torch
 from . import data as D
 from . import export as E
 from . import metrics as M
-from .model import (TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model,
-                    model_from_state_dict)
+from .model import (TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model, expand_inputs,
+                    model_from_state_dict, restandardise_outputs, widen_output_range)
 
 
 def parse_args(argv=None):
@@ -72,6 +74,9 @@ def parse_args(argv=None):
     p.add_argument("--out", help="export folder (models/); no export without it")
     p.add_argument("--run-dir", required=True, help="folder for checkpoint.pt and summary.json")
     p.add_argument("--resume", help="checkpoint.pt to start from (with --epochs 0: re-export)")
+    p.add_argument("--continue", dest="continue_run", action="store_true",
+                   help="continue an interrupted run of the same command from "
+                        "<run-dir>/partial.pt (written after every epoch)")
     p.add_argument("--init-from", help="checkpoint.pt or exported .onnx to fine-tune (warm start, "
                                        "module docs)")
     p.add_argument("--extra-val", nargs="*", default=[],
@@ -121,6 +126,20 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     t0, t_train, step, done = time.time(), 0.0, 0, False
+    partial = os.path.join(args.run_dir, "partial.pt")
+    if getattr(args, "continue_run", False) and os.path.isfile(partial):
+        # An interrupted run of the same command: weights, optimizer, schedule position, the
+        # shuffling stream and the history exactly as after its last finished epoch.
+        p = torch.load(partial, weights_only=False)
+        if p["steps_per_epoch"] != steps_per_epoch or p["total_steps"] != total_steps:
+            raise SystemExit(f"{partial}: another run's checkpoint ({p['total_steps']} planned "
+                             f"steps, this run {total_steps})")
+        model.load_state_dict(p["state_dict"])
+        opt.load_state_dict(p["opt"])
+        gen.set_state(p["gen"])
+        step, t_train = p["step"], p["t_train"]
+        history[:] = p["history"]
+        log(f"continuing {partial} at step {step} of {total_steps} ({t_train:.0f} s trained)")
     while not done and step < total_steps:
         model.train()
         perm = torch.randperm(n, generator=gen)
@@ -151,6 +170,11 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
         history.append(rec)
         log(f"epoch {rec['epoch']:7.3f}  train {rec['train_loss']:.5f}  val {rec['val_loss']:.5f}"
             f"  lr {rec['lr_end']:.2e}  {rec['elapsed_s']:.0f} s")
+        torch.save({"state_dict": model.state_dict(), "opt": opt.state_dict(),
+                    "gen": gen.get_state(), "step": step, "t_train": t_train,
+                    "history": list(history), "steps_per_epoch": steps_per_epoch,
+                    "total_steps": total_steps}, partial + ".tmp")
+        os.replace(partial + ".tmp", partial)
     return time.time() - t0, step
 
 
@@ -257,6 +281,21 @@ def main(argv=None) -> dict:
         else:
             init = torch.load(args.init_from, weights_only=False)
             model = model_from_state_dict(init["state_dict"])
+        expanded = (args.model == "full_airframe"
+                    and model.d_in == len(D.INPUT_LAYOUTS["full"]))
+        if expanded:
+            # The single-airframe Full model grows the airframe inputs with zero weights; its
+            # output range widens to the airframes' measures (the larger vehicles' thrust and
+            # moments) and its output standardisation moves to the new targets, the last layer
+            # rescaled to keep its predictions; the target transform (log mask, shifts) stays.
+            model = expand_inputs(model, train.x, D.input_log_mask(args.model))
+            ok = ~train.crashed
+            widen_output_range(model, train.measures[ok].min(axis=0),
+                               train.measures[ok].max(axis=0))
+            wide = TargetTransform.of_model(args.target_transform, model)
+            restandardise_outputs(model, wide(np.clip(
+                D.targets(train, wide.c_max.astype(np.float32)), wide.c_min, wide.c_max)))
+            log(f"expanded {args.init_from}'s inputs to {model.d_in} (airframe, zero weights)")
         if model.d_in != train.x.shape[1]:
             raise SystemExit(f"--init-from: the model has {model.d_in} inputs, the data "
                              f"{train.x.shape[1]}")
@@ -265,6 +304,8 @@ def main(argv=None) -> dict:
         c_tr = np.clip(D.targets(train, penalty), transform.c_min, transform.c_max) \
             .astype(np.float32)
         warm_start = {"checkpoint": args.init_from, "previous_steps": init.get("steps", 0),
+                      **({"expanded_inputs_from": len(D.INPUT_LAYOUTS["full"])}
+                         if expanded else {}),
                       "previous_wall_time_s": init.get("wall_time_s", 0.0),
                       "previous_epochs": len(init.get("history", [])),
                       "previous_command": (init.get("args") or {}).get("data")}
@@ -273,7 +314,7 @@ def main(argv=None) -> dict:
         penalty = D.crash_penalty(train.measures, train.crashed)
         c_tr = D.targets(train, penalty)
         transform = TargetTransform(args.target_transform, c_tr)
-        model = build_model(train.x, c_tr, transform)
+        model = build_model(train.x, c_tr, transform, D.input_log_mask(args.model))
     baseline = c_tr.mean(axis=0, dtype=np.float64)  # the predict-the-mean baseline
     history = []
     if args.resume:
@@ -389,12 +430,18 @@ def export(args, model, train, val, validation, training) -> None:
         "validation": validation,
         "training": training,
     }
+    if name == "full_airframe":
+        # The admissible airframes: the box of the training rows' airframe parameters.
+        af = train.x[:, len(D.INPUT_LAYOUTS["full"]):].astype(np.float64)
+        meta["airframe_names"] = D.AIRFRAME_NAMES
+        meta["airframe_bounds"] = np.stack([af.min(axis=0), af.max(axis=0)], axis=1).tolist()
     assert len(meta["input_layout"]) == meta["input_dim"]
     E.write_json(os.path.join(args.out, f"{stem}.json"), meta)
     inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)
     E.write_fixture(model, os.path.join(args.out, "fixtures", f"{stem}_parity.json"),
                     onnx_name, inputs)
-    title = {"full": "Full (g, o, τ̄)", "notraj": "No-Traj (g, o, pos_err)"}[name]
+    title = {"full": "Full (g, o, τ̄)", "notraj": "No-Traj (g, o, pos_err)",
+             "full_airframe": "Full, multi-airframe (g, o, τ̄, airframe)"}[name]
     plot_training_curve(training["history"], os.path.join(args.out, "plots",
                                                           f"{stem}_training.png"), title)
     penalty = np.array(list(training["crash_penalty"].values()), dtype=np.float32)
