@@ -92,6 +92,7 @@ pub fn query_to_pb(
         lookahead: s.lookahead_m,
         weights: None,
         current_gains,
+        airframe: None,
     })
 }
 

@@ -159,7 +159,14 @@ impl GainPolicy for TunerPolicy {
                 pos_world_m: Some(s.pos_world_m),
             };
             let la = query_lookahead(f.trajectory, f.t_s, s.pos_world_m);
-            let context = self.kind.context(&obs, &la);
+            // The flight's own airframe (a multi-airframe dataset draws one per run of
+            // samples; a vehicle outside the X family can only be served by a model that
+            // does not take the airframe).
+            let airframe = cfg
+                .vehicle
+                .airframe()
+                .unwrap_or(taco_core::airframe::DEFAULT);
+            let context = self.kind.context(&obs, &la, &airframe);
             if context.iter().any(|v| !v.is_finite()) {
                 // A diverged flight: its state is never used; fly anything deterministic.
                 out[i] = Some(Gains::NOMINAL);

@@ -12,7 +12,9 @@ pub enum MetadataError {
         expected: &'static str,
         found: String,
     },
-    #[error("field `name`: unknown model name {found:?} (expected \"full\" or \"notraj\")")]
+    #[error(
+        "field `name`: unknown model name {found:?} (expected \"full\", \"notraj\" or \"full_airframe\")"
+    )]
     UnknownName { found: String },
     /// A string or integer field that must equal the crate's contract value.
     #[error("field `{field}`: expected {expected}, found {found}")]
@@ -37,6 +39,9 @@ pub enum MetadataError {
     GradOnnxPath { detail: String },
     #[error("field `ensemble`: {detail}")]
     Ensemble { detail: String },
+    /// `airframe_names` or `airframe_bounds`.
+    #[error("field `{field}`: {detail}")]
+    Airframes { field: &'static str, detail: String },
 }
 
 impl MetadataError {
@@ -54,6 +59,7 @@ impl MetadataError {
             Self::OnnxPath { .. } => "onnx",
             Self::GradOnnxPath { .. } => "grad_onnx",
             Self::Ensemble { .. } => "ensemble",
+            Self::Airframes { field, .. } => field,
         }
     }
 }

@@ -8,7 +8,8 @@ use taco_core::layout::{
     CONTROL_DT_S, HORIZON_STEPS, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, QUATERNION_ORDER,
 };
 use taco_core::{
-    FieldError, GainBounds, MEASURE_NAMES, MEASURE_UNITS, ModelKind, NUM_GAINS, NUM_MEASURES,
+    AIRFRAME_DIM, AIRFRAME_NAMES, AirframeBounds, FieldError, GainBounds, MEASURE_NAMES,
+    MEASURE_UNITS, ModelKind, NUM_GAINS, NUM_MEASURES,
 };
 
 use crate::contract::{FORMAT, INPUT_NAME, OUTPUT_NAME};
@@ -53,6 +54,14 @@ pub struct ModelMetadata {
     pub lookahead_points: usize,
     pub lookahead_dt_s: f64,
     pub quaternion_order: String,
+    /// Multi-airframe models (`full_airframe`): the airframe parameter names, in input order
+    /// ([`taco_core::AIRFRAME_NAMES`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub airframe_names: Option<Vec<String>>,
+    /// Multi-airframe models: [lo, hi] of every airframe parameter the model was trained on
+    /// (the airframes it serves).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub airframe_bounds: Option<Vec<[f64; 2]>>,
     pub crash_target_rule: String,
     #[serde(default)]
     pub dataset: serde_json::Value,
@@ -272,6 +281,57 @@ impl ModelMetadata {
                 });
             }
         }
+        match (
+            kind.takes_airframe(),
+            &self.airframe_names,
+            &self.airframe_bounds,
+        ) {
+            (true, Some(names), Some(bounds)) => {
+                if let Some(detail) = names_diff(&AIRFRAME_NAMES, names) {
+                    return Err(MetadataError::Airframes {
+                        field: "airframe_names",
+                        detail,
+                    });
+                }
+                let b: [[f64; 2]; AIRFRAME_DIM] =
+                    bounds.clone().try_into().map_err(|b: Vec<[f64; 2]>| {
+                        MetadataError::Airframes {
+                            field: "airframe_bounds",
+                            detail: format!(
+                                "expected {AIRFRAME_DIM} [lo, hi] pairs, found {}",
+                                b.len()
+                            ),
+                        }
+                    })?;
+                AirframeBounds(b)
+                    .validate()
+                    .map_err(|e| MetadataError::Airframes {
+                        field: "airframe_bounds",
+                        detail: e.to_string(),
+                    })?;
+            }
+            (true, _, _) => {
+                return Err(MetadataError::Airframes {
+                    field: if self.airframe_names.is_none() {
+                        "airframe_names"
+                    } else {
+                        "airframe_bounds"
+                    },
+                    detail: "a full_airframe model needs airframe_names and airframe_bounds".into(),
+                });
+            }
+            (false, None, None) => {}
+            (false, _, _) => {
+                return Err(MetadataError::Airframes {
+                    field: if self.airframe_names.is_some() {
+                        "airframe_names"
+                    } else {
+                        "airframe_bounds"
+                    },
+                    detail: format!("belongs to full_airframe models, not {:?}", self.name),
+                });
+            }
+        }
         if self.default_cost_weights.len() != NUM_MEASURES {
             return Err(MetadataError::CostWeights {
                 detail: format!(
@@ -293,6 +353,13 @@ impl ModelMetadata {
             });
         }
         Ok(kind)
+    }
+
+    /// The airframes a multi-airframe model serves (`None` for a single-airframe model, which
+    /// serves [`taco_core::airframe::DEFAULT`] only); valid metadata has 15 pairs.
+    pub fn airframe_box(&self) -> Option<AirframeBounds> {
+        let b = self.airframe_bounds.as_ref()?;
+        Some(AirframeBounds(std::array::from_fn(|i| b[i])))
     }
 
     /// The gain box (valid metadata has exactly 8 pairs).

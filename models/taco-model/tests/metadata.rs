@@ -333,3 +333,68 @@ fn load_refuses_bad_metadata_files() {
         e => panic!("expected an I/O error, got {e}"),
     }
 }
+
+/// tiny_full.json turned into a multi-airframe model's metadata (layout + airframe ranges).
+fn airframe_meta() -> Value {
+    let mut v = base("full");
+    let layout = ModelKind::FullAirframe.input_layout();
+    v["name"] = json!("full_airframe");
+    v["input_dim"] = json!(layout.len());
+    v["input_layout"] = json!(layout);
+    v["airframe_names"] = json!(taco_core::AIRFRAME_NAMES);
+    let cf = taco_core::airframe::CRAZYFLIE.to_array();
+    let hb = taco_core::airframe::HUMMINGBIRD.to_array();
+    let bounds: Vec<[f64; 2]> = cf
+        .iter()
+        .zip(hb)
+        .map(|(a, b)| [a.min(b), a.max(b)])
+        .collect();
+    v["airframe_bounds"] = json!(bounds);
+    v
+}
+
+#[test]
+fn multi_airframe_metadata_validates_and_states_its_airframes() {
+    let m = parse(&airframe_meta()).unwrap();
+    assert_eq!(m.validate(), Ok(ModelKind::FullAirframe));
+    let b = m.airframe_box().unwrap();
+    b.check(&taco_core::airframe::HUMMINGBIRD).unwrap();
+    b.check(&taco_core::airframe::CRAZYFLIE).unwrap();
+    let e = b
+        .check(&taco_core::airframe::CRAZYFLIE_ROTORPY3)
+        .unwrap_err();
+    assert_eq!(e.field, "tau_m_s");
+    // A single-airframe model states no airframes.
+    assert!(parse(&base("full")).unwrap().airframe_box().is_none());
+}
+
+#[test]
+fn multi_airframe_metadata_refusals_name_the_field() {
+    type Edit = fn(&mut Value);
+    let cases: [(&str, Edit); 5] = [
+        ("airframe_bounds", |v| {
+            v.as_object_mut().unwrap().remove("airframe_bounds");
+        }),
+        ("airframe_names", |v| {
+            v["airframe_names"].as_array_mut().unwrap().swap(0, 1);
+        }),
+        ("airframe_bounds", |v| {
+            v["airframe_bounds"].as_array_mut().unwrap().pop();
+        }),
+        ("airframe_bounds", |v| {
+            v["airframe_bounds"][3] = json!([1.0, 0.5])
+        }),
+        ("input_layout", |v| {
+            v["input_layout"].as_array_mut().unwrap().swap(81, 82);
+        }),
+    ];
+    for (field, edit) in cases {
+        let mut v = airframe_meta();
+        edit(&mut v);
+        let e = parse(&v).unwrap().validate().unwrap_err();
+        assert_field(&e, field);
+    }
+    // Airframe ranges on a single-airframe model are a contradiction.
+    let e = refusal(|v| v["airframe_bounds"] = airframe_meta()["airframe_bounds"].clone());
+    assert_field(&e, "airframe_bounds");
+}

@@ -36,6 +36,27 @@ fn tiny_notraj_parity_with_pytorch() {
     eprintln!("tiny_notraj: worst scaled error {worst:.2e}");
 }
 
+#[test]
+fn tiny_full_airframe_parity_with_pytorch() {
+    let mut p = tiny("full_airframe");
+    assert_eq!(p.kind(), ModelKind::FullAirframe);
+    assert_eq!(p.input_dim(), 96);
+    let b = p.metadata().airframe_box().unwrap();
+    b.check(&taco_core::airframe::HUMMINGBIRD).unwrap();
+    let parity = common::read_parity(&common::fixture("tiny_full_airframe_parity.json"));
+    let worst = common::check_parity(&mut p, &parity, "tiny_full_airframe");
+    eprintln!("tiny_full_airframe: worst scaled error {worst:.2e}");
+    // The airframe is an input: the same gains and state on another airframe predict otherwise.
+    let row: Vec<f32> = parity.inputs[0].iter().map(|v| *v as f32).collect();
+    let mut other = row.clone();
+    other[81..].copy_from_slice(
+        &taco_core::airframe::HUMMINGBIRD
+            .to_array()
+            .map(|v| v as f32),
+    );
+    assert_ne!(p.predict_one(&row).unwrap(), p.predict_one(&other).unwrap());
+}
+
 /// Row-by-row and batched predictions agree, and the builders feed the same rows.
 #[test]
 fn batching_and_builders_agree() {

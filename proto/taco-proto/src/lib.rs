@@ -8,7 +8,7 @@
 
 use taco_core::error::finite;
 use taco_core::{
-    Answer, BudgetRequest, FieldError, Gains, LOOKAHEAD_POINTS, Lookahead, Observation,
+    Airframe, Answer, BudgetRequest, FieldError, Gains, LOOKAHEAD_POINTS, Lookahead, Observation,
     SearchBudget, SearchMode, Selection, VehicleQuery,
 };
 use taco_sim::datagen::query_lookahead;
@@ -203,7 +203,100 @@ pub fn observation_to_pb(o: &Observation) -> pb::VehicleState {
     }
 }
 
-/// Domain query → wire (the inverse of [`vehicle_query_from_pb`] for valid queries).
+/// Domain airframe → wire.
+pub fn airframe_to_pb(a: &Airframe) -> pb::Airframe {
+    let Airframe {
+        mass_kg,
+        ixx_kg_m2,
+        iyy_kg_m2,
+        izz_kg_m2,
+        arm_length_m,
+        k_eta_n_s2,
+        k_m_n_m_s2,
+        k_d_kg,
+        k_z_kg,
+        k_h_kg_m,
+        c_dx_n_s2_m2,
+        c_dy_n_s2_m2,
+        c_dz_n_s2_m2,
+        tau_m_s,
+        rotor_speed_max_rad_s,
+    } = *a;
+    pb::Airframe {
+        mass_kg,
+        ixx_kg_m2,
+        iyy_kg_m2,
+        izz_kg_m2,
+        arm_length_m,
+        k_eta_n_s2,
+        k_m_n_m_s2,
+        k_d_kg,
+        k_z_kg,
+        k_h_kg_m,
+        c_dx_n_s2_m2,
+        c_dy_n_s2_m2,
+        c_dz_n_s2_m2,
+        tau_m_s,
+        rotor_speed_max_rad_s,
+    }
+}
+
+/// Wire airframe → domain: every parameter physical ([`Airframe::validate`]), the error naming
+/// `{field}.mass_kg` etc.
+pub fn airframe_from_pb(a: pb::Airframe, field: &str) -> Result<Airframe> {
+    let pb::Airframe {
+        mass_kg,
+        ixx_kg_m2,
+        iyy_kg_m2,
+        izz_kg_m2,
+        arm_length_m,
+        k_eta_n_s2,
+        k_m_n_m_s2,
+        k_d_kg,
+        k_z_kg,
+        k_h_kg_m,
+        c_dx_n_s2_m2,
+        c_dy_n_s2_m2,
+        c_dz_n_s2_m2,
+        tau_m_s,
+        rotor_speed_max_rad_s,
+    } = a;
+    let out = Airframe {
+        mass_kg,
+        ixx_kg_m2,
+        iyy_kg_m2,
+        izz_kg_m2,
+        arm_length_m,
+        k_eta_n_s2,
+        k_m_n_m_s2,
+        k_d_kg,
+        k_z_kg,
+        k_h_kg_m,
+        c_dx_n_s2_m2,
+        c_dy_n_s2_m2,
+        c_dz_n_s2_m2,
+        tau_m_s,
+        rotor_speed_max_rad_s,
+    };
+    out.validate().map_err(|e| e.under(field))?;
+    Ok(out)
+}
+
+/// A preset's airframe by name ([`taco_core::airframe::preset`]), else an error naming `field`.
+pub fn airframe_preset_from_pb(name: &str, field: &str) -> Result<Airframe> {
+    taco_core::airframe::preset(name).ok_or_else(|| {
+        FieldError::new(
+            field,
+            format!(
+                "unknown preset {name:?} (known: {})",
+                taco_core::airframe::PRESETS.map(|(n, _)| n).join(", ")
+            ),
+        )
+    })
+}
+
+/// Domain query → wire (the inverse of [`vehicle_query_from_pb`] for valid queries; an airframe
+/// travels as its parameters).
 pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
     let VehicleQuery {
         vehicle_id,
@@ -211,6 +304,7 @@ pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
         lookahead,
         weights,
         current_gains,
+        airframe,
     } = q;
     pb::VehicleQuery {
         vehicle_id: vehicle_id.clone(),
@@ -220,6 +314,9 @@ pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
         ))),
         weights: weights.as_ref().map(weights_to_pb),
         current_gains: current_gains.as_ref().map(gains_to_pb),
+        airframe: airframe
+            .as_ref()
+            .map(|a| pb::vehicle_query::Airframe::AirframeParams(airframe_to_pb(a))),
     }
 }
 
@@ -391,6 +488,7 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
         reference: r,
         weights,
         current_gains,
+        airframe,
     } = q;
     if vehicle_id.len() > MAX_VEHICLE_ID_BYTES {
         return Err(FieldError::new(
@@ -409,6 +507,15 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
         current_gains: current_gains
             .map(|g| gains_from_pb(Some(g), "current_gains"))
             .transpose()?,
+        airframe: match airframe {
+            Some(pb::vehicle_query::Airframe::AirframePreset(n)) => {
+                Some(airframe_preset_from_pb(&n, "airframe_preset")?)
+            }
+            Some(pb::vehicle_query::Airframe::AirframeParams(a)) => {
+                Some(airframe_from_pb(a, "airframe_params")?)
+            }
+            None => None,
+        },
     })
 }
 
@@ -418,6 +525,7 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
         gains,
         state,
         reference: rf,
+        airframe,
     } = r;
     let g = gains_from_pb(gains, "gains")?;
     let obs = observation_from_pb(state, "state")?;
@@ -430,6 +538,15 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
             lookahead: reference(l, t, &obs, "")?,
             weights: None,
             current_gains: None,
+            airframe: match airframe {
+                Some(pb::prediction_row::Airframe::AirframePreset(n)) => {
+                    Some(airframe_preset_from_pb(&n, "airframe_preset")?)
+                }
+                Some(pb::prediction_row::Airframe::AirframeParams(a)) => {
+                    Some(airframe_from_pb(a, "airframe_params")?)
+                }
+                None => None,
+            },
         },
     ))
 }
@@ -626,7 +743,49 @@ mod tests {
             })),
             weights: None,
             current_gains: None,
+            airframe: None,
         }
+    }
+
+    #[test]
+    fn airframes_convert_by_preset_or_parameters() {
+        use pb::vehicle_query::Airframe as Af;
+        let hb = taco_core::airframe::HUMMINGBIRD;
+        let mut q = good_query();
+        q.airframe = Some(Af::AirframePreset("hummingbird".into()));
+        assert_eq!(vehicle_query_from_pb(q.clone()).unwrap().airframe, Some(hb));
+        q.airframe = Some(Af::AirframeParams(airframe_to_pb(&hb)));
+        let d = vehicle_query_from_pb(q.clone()).unwrap();
+        assert_eq!(d.airframe, Some(hb));
+        // Round trip: the domain query travels with its airframe's parameters.
+        assert_eq!(vehicle_query_to_pb(&d).airframe, q.airframe);
+        assert_eq!(vehicle_query_from_pb(good_query()).unwrap().airframe, None);
+        q.airframe = Some(Af::AirframePreset("typhoon".into()));
+        let e = vehicle_query_from_pb(q.clone()).unwrap_err();
+        assert_eq!(e.field, "airframe_preset");
+        assert!(e.msg.contains("hummingbird"), "{e}");
+        let mut bad = airframe_to_pb(&hb);
+        bad.tau_m_s = f64::NAN;
+        q.airframe = Some(Af::AirframeParams(bad));
+        assert_eq!(
+            vehicle_query_from_pb(q).unwrap_err().field,
+            "airframe_params.tau_m_s"
+        );
+        let row = pb::PredictionRow {
+            gains: Some(gains_to_pb(&Gains::NOMINAL)),
+            state: good_query().state,
+            reference: Some(pb::prediction_row::Reference::Lookahead(lookahead_to_pb(
+                &[[0.0; 3]; LOOKAHEAD_POINTS],
+            ))),
+            airframe: Some(pb::prediction_row::Airframe::AirframeParams(pb::Airframe {
+                mass_kg: -1.0,
+                ..airframe_to_pb(&hb)
+            })),
+        };
+        assert_eq!(
+            prediction_row_from_pb(row).unwrap_err().field,
+            "airframe_params.mass_kg"
+        );
     }
 
     #[test]
@@ -755,6 +914,7 @@ mod tests {
             lookahead: std::array::from_fn(|k| [0.05 * k as f64, 0.0, 0.1]),
             weights: Some([1.0, 1.0, 1.0, 0.1, 0.01, 0.0, 0.0, 1.0]),
             current_gains: Some(Gains::NOMINAL),
+            airframe: None,
         };
         assert_eq!(vehicle_query_from_pb(vehicle_query_to_pb(&q)).unwrap(), q);
     }

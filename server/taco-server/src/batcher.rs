@@ -342,6 +342,7 @@ mod tests {
                 lookahead: [[0.0; 3]; 21],
                 weights: None,
                 current_gains: None,
+                airframe: None,
             }],
             budget: BudgetRequest::default(),
             seed: Some(seed),

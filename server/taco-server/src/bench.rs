@@ -182,6 +182,7 @@ fn warm_queries(
                 obs: obs_before,
                 weights: None,
                 current_gains: None,
+                airframe: None,
             };
             let prev = engine.optimize(OptimizeRequest {
                 vehicles: vec![before],
@@ -194,6 +195,7 @@ fn warm_queries(
                 lookahead: query_lookahead(&poly, t, pos),
                 weights: None,
                 current_gains: prev.choices.first().map(|c| c.gains),
+                airframe: None,
             })
         })
         .collect()

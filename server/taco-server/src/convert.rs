@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use taco_core::error::finite;
-use taco_core::{FieldError, GAIN_NAMES};
+use taco_core::{AIRFRAME_NAMES, FieldError, GAIN_NAMES};
 use taco_proto::{
     answer_to_pb, budget_from_pb, budget_to_pb, gains_from_pb, gains_to_pb, measures_to_pb,
     observation_from_pb, pb, polynomial_from_pb, polynomial_to_pb, prediction_row_from_pb,
@@ -14,8 +14,8 @@ use taco_proto::{
 };
 use taco_tuner::adapt::AdaptConfig;
 use taco_tuner::api::{
-    AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
+    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, Limits, ModelInfo, OptimizeOutcome,
+    OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
 };
 
 /// Validates and converts an OptimizeGains request (the vehicle count is checked before any
@@ -279,6 +279,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         supports_adaptation,
         search_modes,
         selection_rules,
+        airframes,
     } = info;
     pb::ModelInfo {
         name: name.clone(),
@@ -306,6 +307,23 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         max_trajectory_pieces: u32::try_from(limits.max_trajectory_pieces).unwrap_or(u32::MAX),
         search_modes: search_modes.iter().map(search_mode_info_to_pb).collect(),
         selection_rules: selection_rules.iter().map(selection_info_to_pb).collect(),
+        airframes: Some(airframes_to_pb(airframes)),
+    }
+}
+
+fn airframes_to_pb(a: &AirframeInfo) -> pb::ModelAirframes {
+    let AirframeInfo { presets, bounds } = a;
+    pb::ModelAirframes {
+        presets: presets.clone(),
+        ranges: AIRFRAME_NAMES
+            .iter()
+            .zip(bounds.0)
+            .map(|(n, [min, max])| pb::AirframeRange {
+                name: (*n).into(),
+                min,
+                max,
+            })
+            .collect(),
     }
 }
 
@@ -369,6 +387,7 @@ mod tests {
             })),
             weights: None,
             current_gains: None,
+            airframe: None,
         };
         let mut bad = good.clone();
         bad.state.as_mut().unwrap().attitude = Some(pb::Quaternion {

@@ -5,8 +5,8 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use taco_core::{
-    BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES,
-    SearchBudget, SearchMode, Selection, VehicleQuery,
+    Airframe, BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS,
+    NUM_MEASURES, SearchBudget, SearchMode, Selection, VehicleQuery,
 };
 use taco_model::{ModelError, Predictor, PredictorConfig, Proposer};
 use taco_sim::datagen::query_lookahead;
@@ -15,8 +15,8 @@ use taco_tuner::select::{PessimisticRule, Selected};
 use taco_tuner::{BatchPredictor, GainProposer, Query, RngStream, SearchError};
 
 pub use taco_tuner::api::{
-    AdaptOutcome, AdaptRequest, GainChoice, Limits, ModelInfo, OptimizeOutcome, OptimizeRequest,
-    PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
+    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, Limits, ModelInfo, OptimizeOutcome,
+    OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
 };
 
 use crate::error::ServerError;
@@ -133,6 +133,27 @@ fn check_gain_bounds(
         }
     }
     Ok(())
+}
+
+/// The vehicle's airframe (`None`: the default) inside the airframes the model serves, else
+/// INVALID_ARGUMENT `{field}.{parameter}`.
+fn check_airframe(
+    info: &AirframeInfo,
+    airframe: Option<&Airframe>,
+    field: &str,
+) -> Result<(), ServerError> {
+    let a = airframe.copied().unwrap_or(taco_core::airframe::DEFAULT);
+    info.bounds.check(&a).map_err(|e| {
+        let e = e.under(field);
+        ServerError::invalid(
+            e.field,
+            if info.presets.len() == 1 {
+                format!("{} (the model serves the {} only)", e.msg, info.presets[0])
+            } else {
+                e.msg
+            },
+        )
+    })
 }
 
 /// The FLOPs per row of each network.
@@ -470,6 +491,7 @@ impl Engine {
             supports_adaptation: gradient.is_some(),
             search_modes,
             selection_rules,
+            airframes: AirframeInfo::new(meta.airframe_box()),
         };
         Ok(Self {
             predictor,
@@ -599,6 +621,11 @@ impl Engine {
                 if let Some(g) = &current {
                     check_gain_bounds(&self.bounds, g, &format!("vehicles[{i}].current_gains"))?;
                 }
+                check_airframe(
+                    &self.info.airframes,
+                    v.airframe.as_ref(),
+                    &format!("vehicles[{i}].airframe"),
+                )?;
                 let r = rows_of(&cfg, current.is_some(), heads, members);
                 rows = Rows {
                     screen: rows.screen + r.screen,
@@ -874,6 +901,7 @@ impl Engine {
             lookahead: query_lookahead(&adapted.trajectory, start_time_s, pos),
             weights: Some(weights),
             current_gains: Some(gains),
+            airframe: None,
         };
         let (choice, mut work) = if optimize_gains {
             let out = self.optimize(OptimizeRequest {
@@ -941,6 +969,11 @@ impl Engine {
         for (i, row) in rows.iter().enumerate() {
             let g = row.gains.to_array();
             check_gain_bounds(&self.bounds, &g, &format!("rows[{i}].gains"))?;
+            check_airframe(
+                &self.info.airframes,
+                row.query.airframe.as_ref(),
+                &format!("rows[{i}].airframe"),
+            )?;
             x.extend(g.map(|v| v as f32));
             x.extend(self.context(&row.query));
         }
@@ -1028,6 +1061,7 @@ mod tests {
             lookahead: std::array::from_fn(|k| [offset + 0.05 * k as f64, 0.0, 0.0]),
             weights: None,
             current_gains: None,
+            airframe: None,
         }
     }
 
@@ -1388,6 +1422,59 @@ mod tests {
         assert_eq!(e.info().input_layout.len(), 21);
         let out = e.optimize(request(vec![query("a", 0.2)], None)).unwrap();
         assert_eq!(out.choices.len(), 1);
+    }
+
+    /// A single-airframe model serves the Crazyflie 2.0 only; a multi-airframe model the
+    /// airframes of its ranges, and its rows carry the vehicle's airframe (issue 16).
+    #[test]
+    fn models_serve_the_airframes_of_their_ranges() {
+        use taco_core::airframe::{CRAZYFLIE, CRAZYFLIE_ROTORPY3, HUMMINGBIRD};
+        let on = |a: Option<taco_core::Airframe>| VehicleQuery {
+            airframe: a,
+            ..query("a", 0.2)
+        };
+        let mut single = engine("tiny_full.json", small());
+        assert_eq!(single.info().airframes.presets, ["crazyflie"]);
+        single.optimize(request(vec![on(None)], None)).unwrap();
+        single
+            .optimize(request(vec![on(Some(CRAZYFLIE))], None))
+            .unwrap();
+        assert_eq!(
+            invalid_field(single.optimize(request(vec![on(None), on(Some(HUMMINGBIRD))], None))),
+            "vehicles[1].airframe.mass_kg"
+        );
+        let row = |a| PredictionRow {
+            gains: Gains::NOMINAL,
+            query: on(a),
+        };
+        assert_eq!(
+            invalid_field(single.predict(vec![row(Some(CRAZYFLIE_ROTORPY3))])),
+            "rows[0].airframe.tau_m_s"
+        );
+
+        let mut multi = engine("tiny_full_airframe.json", small());
+        assert_eq!(multi.context_kind(), ModelKind::FullAirframe);
+        assert_eq!(multi.info().airframes.presets, ["crazyflie", "hummingbird"]);
+        let out = multi
+            .predict(vec![
+                row(None),
+                row(Some(CRAZYFLIE)),
+                row(Some(HUMMINGBIRD)),
+            ])
+            .unwrap();
+        // No airframe is the Crazyflie; the Hummingbird's rows differ.
+        assert_eq!(out.measures[0], out.measures[1]);
+        assert_ne!(out.measures[0], out.measures[2]);
+        let a = multi
+            .optimize(request(vec![on(None), on(Some(HUMMINGBIRD))], Some(4)))
+            .unwrap();
+        assert_eq!(a.choices.len(), 2);
+        let mut heavy = HUMMINGBIRD;
+        heavy.mass_kg = 0.8;
+        assert_eq!(
+            invalid_field(multi.optimize(request(vec![on(Some(heavy))], None))),
+            "vehicles[0].airframe.mass_kg"
+        );
     }
 
     fn invalid_field(r: Result<impl std::fmt::Debug, ServerError>) -> String {

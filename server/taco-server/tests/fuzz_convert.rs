@@ -35,6 +35,7 @@ fn query(id: &str) -> pb::VehicleQuery {
         lookahead: std::array::from_fn(|k| [0.02 * k as f64, 0.0, 0.0]),
         weights: None,
         current_gains: None,
+        airframe: None,
     })
 }
 
@@ -87,6 +88,7 @@ fn predict() -> pb::PredictPerformanceRequest {
                     pb::prediction_row::Reference::Trajectory(t)
                 }
             }),
+            airframe: None,
         }],
     }
 }

@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 
+use taco_core::AirframeBounds;
 use taco_core::{
     Answer, BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
     SearchMode, Selection, VehicleQuery,
@@ -214,6 +215,33 @@ pub struct ModelInfo {
     pub search_modes: Vec<SearchModeInfo>,
     /// Every selection rule the server answers (the default one is `default_budget.selection`).
     pub selection_rules: Vec<SelectionInfo>,
+    /// The airframes the model serves.
+    pub airframes: AirframeInfo,
+}
+
+/// The airframes a model serves (issue 16).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AirframeInfo {
+    /// The preset names inside `bounds`.
+    pub presets: Vec<String>,
+    /// The admissible range of every parameter: a multi-airframe model's training ranges, the
+    /// one point [`taco_core::airframe::DEFAULT`] for a single-airframe model.
+    pub bounds: AirframeBounds,
+}
+
+impl AirframeInfo {
+    /// The airframes of a model: `bounds` from its metadata, or the default airframe alone.
+    pub fn new(bounds: Option<AirframeBounds>) -> Self {
+        let bounds = bounds.unwrap_or_else(|| {
+            AirframeBounds::enclosing([&taco_core::airframe::DEFAULT]).expect("one airframe")
+        });
+        let presets = taco_core::airframe::PRESETS
+            .iter()
+            .filter(|(_, a)| bounds.check(a).is_ok())
+            .map(|(n, _)| n.to_string())
+            .collect();
+        Self { presets, bounds }
+    }
 }
 
 /// One selection rule as GetModelInfo describes it.

@@ -190,6 +190,9 @@ pub const CRAZYFLIE: Airframe = Airframe {
     rotor_speed_max_rad_s: 2500.0,
 };
 
+/// The airframe of a vehicle that names none: the Crazyflie 2.0 (TACO's vehicle).
+pub const DEFAULT: Airframe = CRAZYFLIE;
+
 /// The Crazyflie 2.0 with RotorPy 3.0's slower motor (τ_m = 72 ms).
 pub const CRAZYFLIE_ROTORPY3: Airframe = Airframe {
     tau_m_s: 0.072,

@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::airframe::{AIRFRAME_DIM, AIRFRAME_NAMES, Airframe};
 use crate::gains::{GAIN_NAMES, NUM_GAINS};
 
 /// Control step of the simulator and the controller, s (RotorPy's 100 Hz).
@@ -43,6 +44,8 @@ pub const POS_ERR_NAMES: [&str; 3] = ["ex_world_m", "ey_world_m", "ez_world_m"];
 
 /// Input width of the Full model: g (8) + o (10) + τ̄ (21 × 3).
 pub const FULL_INPUT_DIM: usize = NUM_GAINS + OBS_DIM + 3 * LOOKAHEAD_POINTS;
+/// Input width of the multi-airframe Full model: the Full row + the airframe (15).
+pub const FULL_AIRFRAME_INPUT_DIM: usize = FULL_INPUT_DIM + AIRFRAME_DIM;
 /// Input width of the No-Traj model: g (8) + o (10) + e_p (3).
 pub const NOTRAJ_INPUT_DIM: usize = NUM_GAINS + OBS_DIM + 3;
 
@@ -67,8 +70,9 @@ impl Observation {
     }
 }
 
-/// Which predictor a row is built for: with the trajectory lookahead τ̄ (Full) or with the
-/// position error only (the paper's No-Traj ablation). The model metadata's `name`.
+/// Which predictor a row is built for: with the trajectory lookahead τ̄ (Full), with the
+/// position error only (the paper's No-Traj ablation), or the Full row followed by the
+/// vehicle's airframe (one model for many airframes, issue #16). The model metadata's `name`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelKind {
@@ -76,6 +80,9 @@ pub enum ModelKind {
     Full,
     /// o (10) + e_p (3).
     NoTraj,
+    /// o (10) + τ̄ (63) + the airframe ([`AIRFRAME_NAMES`], 15).
+    #[serde(rename = "full_airframe")]
+    FullAirframe,
 }
 
 impl ModelKind {
@@ -84,7 +91,16 @@ impl ModelKind {
         match self {
             Self::Full => "full",
             Self::NoTraj => "notraj",
+            Self::FullAirframe => "full_airframe",
         }
+    }
+
+    /// Every kind, in name order of the docs.
+    pub const ALL: [ModelKind; 3] = [Self::Full, Self::NoTraj, Self::FullAirframe];
+
+    /// Whether the rows carry the vehicle's airframe.
+    pub fn takes_airframe(self) -> bool {
+        self == Self::FullAirframe
     }
 
     /// Parses a metadata `name`.
@@ -92,6 +108,7 @@ impl ModelKind {
         match name {
             "full" => Some(Self::Full),
             "notraj" => Some(Self::NoTraj),
+            "full_airframe" => Some(Self::FullAirframe),
             _ => None,
         }
     }
@@ -110,10 +127,12 @@ impl ModelKind {
         match self {
             Self::Full => FULL_INPUT_DIM,
             Self::NoTraj => NOTRAJ_INPUT_DIM,
+            Self::FullAirframe => FULL_AIRFRAME_INPUT_DIM,
         }
     }
 
-    /// The input names of a row, in order: the gains, o, then `tau{k}_{x,y,z}` or e_p.
+    /// The input names of a row, in order: the gains, o, then `tau{k}_{x,y,z}` or e_p, then
+    /// (multi-airframe) the airframe.
     pub fn input_layout(self) -> Vec<String> {
         let mut names: Vec<String> = GAIN_NAMES
             .iter()
@@ -121,11 +140,14 @@ impl ModelKind {
             .map(|s| s.to_string())
             .collect();
         match self {
-            Self::Full => {
+            Self::Full | Self::FullAirframe => {
                 for k in 0..LOOKAHEAD_POINTS {
                     for a in ["x", "y", "z"] {
                         names.push(format!("tau{k}_{a}"));
                     }
+                }
+                if self == Self::FullAirframe {
+                    names.extend(AIRFRAME_NAMES.map(String::from));
                 }
             }
             Self::NoTraj => names.extend(POS_ERR_NAMES.map(String::from)),
@@ -133,14 +155,24 @@ impl ModelKind {
         names
     }
 
-    /// The context after the gains, in f32 as the model takes it.
-    pub fn context(self, obs: &Observation, lookahead: &Lookahead) -> Vec<f32> {
+    /// The context after the gains, in f32 as the model takes it (`airframe` is only part of
+    /// the multi-airframe rows).
+    pub fn context(
+        self,
+        obs: &Observation,
+        lookahead: &Lookahead,
+        airframe: &Airframe,
+    ) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.len());
         out.extend(obs.to_array().map(|v| v as f32));
         match self {
             Self::Full => out.extend(lookahead.iter().flatten().map(|v| *v as f32)),
             // e_p = x(t) − τ(t) = −τ̄₀.
             Self::NoTraj => out.extend(lookahead[0].map(|v| (-v) as f32)),
+            Self::FullAirframe => {
+                out.extend(lookahead.iter().flatten().map(|v| *v as f32));
+                out.extend(airframe.to_array().map(|v| v as f32));
+            }
         }
         out
     }
@@ -163,7 +195,8 @@ mod tests {
             *p = [k as f64, -(k as f64), 0.5];
         }
         la[0] = [0.1, -0.2, 0.3];
-        let full = ModelKind::Full.context(&obs, &la);
+        let cf = crate::airframe::CRAZYFLIE;
+        let full = ModelKind::Full.context(&obs, &la, &cf);
         assert_eq!(full.len(), 73);
         assert_eq!(
             &full[..10],
@@ -171,22 +204,30 @@ mod tests {
         );
         assert_eq!(&full[10..13], &[0.1, -0.2, 0.3]);
         assert_eq!(full[13 + 3 * 4], 5.0);
-        let nt = ModelKind::NoTraj.context(&obs, &la);
+        let nt = ModelKind::NoTraj.context(&obs, &la, &cf);
         assert_eq!(nt.len(), 13);
         assert_eq!(&nt[10..], &[-0.1, 0.2, -0.3]);
+        let hb = crate::airframe::HUMMINGBIRD;
+        let af = ModelKind::FullAirframe.context(&obs, &la, &hb);
+        assert_eq!(af.len(), 88);
+        assert_eq!(&af[..73], &full[..]);
+        assert_eq!(af[73], 0.5);
+        assert_eq!(af[87], 1500.0);
     }
 
     #[test]
     fn names_round_trip() {
-        for k in [ModelKind::Full, ModelKind::NoTraj] {
+        for k in ModelKind::ALL {
             assert_eq!(ModelKind::from_name(k.name()), Some(k));
+            let json = serde_json::to_string(&k).unwrap();
+            assert_eq!(json, format!("\"{}\"", k.name()));
         }
         assert_eq!(ModelKind::from_name("Full"), None);
     }
 
     #[test]
     fn layouts_have_their_widths() {
-        for k in [ModelKind::Full, ModelKind::NoTraj] {
+        for k in ModelKind::ALL {
             let l = k.input_layout();
             assert_eq!(l.len(), k.input_dim());
             assert_eq!(&l[..NUM_GAINS], &GAIN_NAMES);
@@ -194,5 +235,7 @@ mod tests {
         }
         assert_eq!(ModelKind::Full.input_layout()[80], "tau20_z");
         assert_eq!(ModelKind::NoTraj.input_layout()[20], "ez_world_m");
+        assert_eq!(ModelKind::FullAirframe.input_layout()[81], "mass_kg");
+        assert_eq!(ModelKind::FullAirframe.input_dim(), 96);
     }
 }

@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::airframe::{self, Airframe};
 use crate::error::FieldError;
 use crate::gains::Gains;
 use crate::layout::{Lookahead, ModelKind, Observation};
@@ -23,12 +24,20 @@ pub struct VehicleQuery {
     /// search starts from them and always re-evaluates them (warm start; see
     /// [`SearchMode::Cascade`]).
     pub current_gains: Option<Gains>,
+    /// The vehicle's airframe, if it says (a preset's or its own parameters; issue #16);
+    /// `None` is the Crazyflie 2.0 ([`airframe::DEFAULT`]).
+    pub airframe: Option<Airframe>,
 }
 
 impl VehicleQuery {
+    /// The airframe the query is for.
+    pub fn airframe_or_default(&self) -> Airframe {
+        self.airframe.unwrap_or(airframe::DEFAULT)
+    }
+
     /// The model context after the gains.
     pub fn context(&self, kind: ModelKind) -> Vec<f32> {
-        kind.context(&self.obs, &self.lookahead)
+        kind.context(&self.obs, &self.lookahead, &self.airframe_or_default())
     }
 }
 

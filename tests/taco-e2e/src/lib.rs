@@ -164,6 +164,7 @@ pub fn query(id: &str, offset_m: f64) -> pb::VehicleQuery {
         ))),
         weights: None,
         current_gains: None,
+        airframe: None,
     }
 }
 
@@ -188,6 +189,7 @@ pub fn row(gains: pb::Gains, offset_m: f64) -> pb::PredictionRow {
         reference: Some(pb::prediction_row::Reference::Lookahead(lookahead(
             offset_m, 1.0,
         ))),
+        airframe: None,
     }
 }
 
