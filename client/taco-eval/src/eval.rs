@@ -343,6 +343,9 @@ pub struct EvalConfig {
     /// outside this envelope ([`taco_gain_loop::guard`]); `None`: always ask.
     #[serde(skip)]
     pub envelope: Option<Envelope>,
+    /// The vehicles' airframe (issue 16); `None` is the Crazyflie 2.0. The oracles search on
+    /// it, and the TACO methods send it with every request.
+    pub airframe: Option<taco_core::Airframe>,
 }
 
 impl EvalConfig {
@@ -357,6 +360,9 @@ impl EvalConfig {
             return Err(FieldError::new("trajectories", "need at least one"));
         }
         check_latency_ms("latency_ms", self.latency_ms)?;
+        if let Some(a) = &self.airframe {
+            a.validate().map_err(|e| e.under("airframe"))?;
+        }
         if f64::from(self.latency_ms) / 1e3 >= self.scheduler.deadline_s {
             return Err(FieldError::new(
                 "latency_ms",
@@ -674,7 +680,10 @@ pub fn run_table2(
         .collect::<Result<_, _>>()?;
     let run = Table2Run {
         cfg,
-        params: VehicleParams::crazyflie(),
+        params: cfg
+            .airframe
+            .as_ref()
+            .map_or_else(VehicleParams::crazyflie, VehicleParams::from_airframe),
         rt: tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -949,6 +958,7 @@ mod tests {
             },
             oracle_adaptive: OracleConfig::adaptive_default(2),
             envelope: None,
+            airframe: None,
         }
     }
 

@@ -22,12 +22,23 @@ use taco_gain_loop::tuner::{Snapshot, Tuner};
 pub struct SimFleet {
     sim: BatchSim<AnyTrajectory>,
     end_step: Vec<u64>,
+    /// The simulated airframe when it is not the default (sent with every request).
+    airframe: Option<taco_core::Airframe>,
 }
 
 impl SimFleet {
     pub fn new(sim: BatchSim<AnyTrajectory>, end_step: Vec<u64>) -> Self {
         assert_eq!(sim.len(), end_step.len());
-        Self { sim, end_step }
+        let airframe = sim
+            .model()
+            .params
+            .airframe()
+            .filter(|a| *a != taco_core::airframe::DEFAULT);
+        Self {
+            sim,
+            end_step,
+            airframe,
+        }
     }
 
     pub fn sim(&self) -> &BatchSim<AnyTrajectory> {
@@ -58,6 +69,10 @@ impl Fleet for SimFleet {
 
     fn apply_gains(&mut self, i: usize, gains: &Gains) {
         self.sim.set_gains(i, gains);
+    }
+
+    fn airframe(&self, _i: usize) -> Option<taco_core::Airframe> {
+        self.airframe
     }
 }
 

@@ -69,19 +69,30 @@ pub struct MethodServers {
     pub processes: Vec<ServerProcess>,
 }
 
+/// The model file of the multi-airframe Full model (what `serve_methods` starts for the Full
+/// method when the vehicles are of another airframe).
+pub const FULL_AIRFRAME_MODEL: &str = "full_airframe.json";
+
 /// For each server-backed method of `methods` ([`Method::tuners`], in table order): its URL in
-/// `given`, else a server started on its model file in `models_dir`.
+/// `given`, else a server started on its model file in `models_dir` (with `other_airframe`, the
+/// Full method's is [`FULL_AIRFRAME_MODEL`]).
 pub fn serve_methods(
     methods: &[Method],
     given: &BTreeMap<Method, String>,
     allow_remote: bool,
     models_dir: &Path,
+    other_airframe: bool,
 ) -> Result<MethodServers, EvalError> {
     let mut out = MethodServers::default();
     for (m, model_file, _) in Method::tuners() {
         if !methods.contains(&m) {
             continue;
         }
+        let model_file = if other_airframe && model_file == "full.json" {
+            FULL_AIRFRAME_MODEL
+        } else {
+            model_file
+        };
         let s = serve(
             given.get(&m).map(String::as_str),
             allow_remote,
@@ -126,14 +137,33 @@ mod tests {
             (m("full"), "127.0.0.1:1".to_string()),
             (m("notraj"), "127.0.0.1:2".to_string()),
         ]);
-        let s = serve_methods(&[m("mpc"), m("notraj")], &given, false, Path::new("x")).unwrap();
+        let s = serve_methods(
+            &[m("mpc"), m("notraj")],
+            &given,
+            false,
+            Path::new("x"),
+            false,
+        )
+        .unwrap();
         assert_eq!(
             s.urls.into_iter().collect::<Vec<_>>(),
             [(m("notraj"), "http://127.0.0.1:2".to_string())]
         );
         assert!(s.processes.is_empty());
-        let none = serve_methods(&[m("nominal")], &BTreeMap::new(), false, Path::new("x")).unwrap();
+        let none = serve_methods(
+            &[m("nominal")],
+            &BTreeMap::new(),
+            false,
+            Path::new("x"),
+            false,
+        )
+        .unwrap();
         assert!(none.urls.is_empty());
+        // Another airframe: the Full method's server runs the multi-airframe model.
+        let e = serve_methods(&[m("full")], &BTreeMap::new(), false, Path::new("x"), true)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(FULL_AIRFRAME_MODEL), "{e}");
         let full = serve_full(Some("localhost:3"), false, Path::new("x")).unwrap();
         assert!(full.url.ends_with("localhost:3"), "{}", full.url);
     }

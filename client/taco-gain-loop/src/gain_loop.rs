@@ -30,6 +30,11 @@ pub trait Fleet {
     fn observe(&self, i: usize) -> Snapshot;
     /// Vehicle `i` flies `gains` from its next control step on.
     fn apply_gains(&mut self, i: usize, gains: &Gains);
+    /// Vehicle `i`'s airframe, sent with every request; `None` (the default) is the
+    /// Crazyflie 2.0.
+    fn airframe(&self, _i: usize) -> Option<taco_core::Airframe> {
+        None
+    }
 }
 
 /// How the loop's clock relates to the wall clock.
@@ -179,6 +184,7 @@ impl<T: Tuner> GainLoop<T> {
                     snapshot: fleet.observe(i),
                     current_gains: Some(self.schedulers[i].gains()),
                     timeout: Duration::from_secs_f64(t.timeout_s),
+                    airframe: fleet.airframe(i),
                 };
                 let (tuner, tx, seq) = (self.tuner.clone(), self.tx.clone(), t.seq);
                 self.outstanding += 1;

@@ -80,6 +80,7 @@ pub fn query_to_pb(
     vehicle_id: &str,
     s: &Snapshot,
     current_gains: Option<Gains>,
+    airframe: Option<taco_core::Airframe>,
 ) -> pb::VehicleQuery {
     taco_proto::vehicle_query_to_pb(&VehicleQuery {
         vehicle_id: vehicle_id.to_string(),
@@ -92,7 +93,7 @@ pub fn query_to_pb(
         lookahead: s.lookahead_m,
         weights: None,
         current_gains,
-        airframe: None,
+        airframe,
     })
 }
 
@@ -520,6 +521,7 @@ impl Tuner for GrpcTuner {
             &request.vehicle_id,
             &request.snapshot,
             request.current_gains,
+            request.airframe,
         );
         let r = self
             .optimize(vec![q], request.timeout)
@@ -679,7 +681,7 @@ mod tests {
             omega_body_rad_s: [0.01, 0.02, 0.03],
             lookahead_m: std::array::from_fn(|k| [k as f64 * 0.01, 0.0, -0.5]),
         };
-        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s, None)).unwrap();
+        let q = taco_proto::vehicle_query_from_pb(query_to_pb("cf7", &s, None, None)).unwrap();
         assert_eq!(q.vehicle_id, "cf7");
         assert_eq!(q.obs.vel_world_m_s, s.vel_world_m_s);
         assert_eq!(q.obs.pos_world_m, Some(s.pos_world_m));

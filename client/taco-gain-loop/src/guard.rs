@@ -153,6 +153,7 @@ mod tests {
             snapshot: s,
             current_gains: None,
             timeout: Duration::from_millis(100),
+            airframe: None,
         };
         let inside = rt.block_on(g.tune(ask(snap(0.2, 1.2)))).unwrap();
         assert_eq!(inside.gains, Gains::from_array([9.0; 8]));

@@ -359,6 +359,7 @@ impl Tuner for ReplicaSet {
             &request.vehicle_id,
             &request.snapshot,
             request.current_gains,
+            request.airframe,
         );
         let (r, _) = self
             .call(request.timeout, |_, t, left| {

@@ -49,6 +49,10 @@ pub struct TuneRequest {
     pub current_gains: Option<Gains>,
     /// The tuner must give up after this long (the reply would be ignored anyway).
     pub timeout: Duration,
+    /// The vehicle's airframe when it is not the Crazyflie 2.0 (issue 16; [`Fleet::airframe`]).
+    ///
+    /// [`Fleet::airframe`]: crate::gain_loop::Fleet::airframe
+    pub airframe: Option<taco_core::Airframe>,
 }
 
 /// A tuner's answer.

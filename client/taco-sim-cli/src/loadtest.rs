@@ -194,7 +194,7 @@ async fn stream_vehicle(tuner: GrpcTuner, v: usize, pool: &QueryPool, s: Schedul
                 }
                 let sent = Instant::now();
                 rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
-                let q = query_to_pb(&id, pool.get(v, k - 1), current);
+                let q = query_to_pb(&id, pool.get(v, k - 1), current, None);
                 rec.sent += 1;
                 if let Err(e) = stream.send(k - 1, q).await {
                     rec.streams.broken += 1;
@@ -306,7 +306,7 @@ pub async fn loadtest(
                 tokio::time::sleep_until(at).await;
                 let sent = Instant::now();
                 rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
-                let q = query_to_pb(&id, pool.get(v, u64::from(k)), current);
+                let q = query_to_pb(&id, pool.get(v, u64::from(k)), current, None);
                 rec.sent += 1;
                 let r = replicas
                     .call(deadline, |_, t, left| {
@@ -496,7 +496,7 @@ pub async fn latency(
 ) -> LatencyReport {
     let (mut lat, mut comp, mut errors) = (Vec::new(), Vec::new(), 0);
     for k in 0..warmup + requests {
-        let q = query_to_pb("latency", pool.get(k, k as u64), None);
+        let q = query_to_pb("latency", pool.get(k, k as u64), None, None);
         let t = Instant::now();
         let r = tuner.optimize(vec![q], timeout).await;
         let ms = t.elapsed().as_secs_f64() * 1e3;

@@ -164,6 +164,49 @@ impl Airframe {
         Ok(())
     }
 
+    /// The airframe carrying a payload of `payload_kg` like its own mass (a battery or deck
+    /// near the centre of mass): the mass grows by it and the inertias by the same factor
+    /// (m + m_p) / m; the rotors are unchanged.
+    pub fn with_payload(&self, payload_kg: f64) -> Self {
+        let f = (self.mass_kg + payload_kg) / self.mass_kg;
+        Self {
+            mass_kg: self.mass_kg + payload_kg,
+            ixx_kg_m2: self.ixx_kg_m2 * f,
+            iyy_kg_m2: self.iyy_kg_m2 * f,
+            izz_kg_m2: self.izz_kg_m2 * f,
+            ..*self
+        }
+    }
+
+    /// Parses `PRESET` or `PRESET+PAYLOAD_KG` (`crazyflie+0.012`: the Crazyflie 2.0 with 12 g
+    /// of payload, [`Airframe::with_payload`]); the error says what is wrong.
+    pub fn parse_spec(spec: &str) -> Result<Self, FieldError> {
+        let (name, payload) = match spec.split_once('+') {
+            Some((n, p)) => (n, Some(p)),
+            None => (spec, None),
+        };
+        let base = preset(name.trim()).ok_or_else(|| {
+            FieldError::new(
+                "airframe",
+                format!(
+                    "unknown preset {name:?} (known: {})",
+                    PRESETS.map(|(n, _)| n).join(", ")
+                ),
+            )
+        })?;
+        let Some(p) = payload else { return Ok(base) };
+        let kg: f64 = p.trim().trim_end_matches("kg").parse().map_err(|_| {
+            FieldError::new("airframe", format!("payload {p:?} is not a number of kg"))
+        })?;
+        if !(kg.is_finite() && kg >= 0.0) {
+            return Err(FieldError::new(
+                "airframe",
+                format!("payload must be finite and >= 0 kg, got {kg}"),
+            ));
+        }
+        Ok(base.with_payload(kg))
+    }
+
     /// Ratio of the rotors' full thrust to the weight, 4 k_eta Ω_max² / (m g) with g = 9.81.
     pub fn thrust_to_weight(&self) -> f64 {
         4.0 * self.k_eta_n_s2 * self.rotor_speed_max_rad_s.powi(2) / (self.mass_kg * 9.81)
@@ -356,6 +399,24 @@ mod tests {
         a.validate().unwrap();
         a.tau_m_s = 0.0;
         assert_eq!(a.validate().unwrap_err().field, "tau_m_s");
+    }
+
+    #[test]
+    fn payloads_and_specs() {
+        let a = CRAZYFLIE.with_payload(0.012);
+        assert!((a.mass_kg - 0.042).abs() < 1e-15);
+        assert!((a.ixx_kg_m2 - 1.43e-5 * 1.4).abs() < 1e-18);
+        assert_eq!(a.k_eta_n_s2, CRAZYFLIE.k_eta_n_s2);
+        assert_eq!(Airframe::parse_spec("crazyflie+0.012").unwrap(), a);
+        assert_eq!(Airframe::parse_spec("crazyflie + 0.012kg").unwrap(), a);
+        assert_eq!(Airframe::parse_spec("hummingbird").unwrap(), HUMMINGBIRD);
+        for bad in ["typhoon", "crazyflie+x", "crazyflie+-0.01", "crazyflie+inf"] {
+            assert_eq!(
+                Airframe::parse_spec(bad).unwrap_err().field,
+                "airframe",
+                "{bad}"
+            );
+        }
     }
 
     #[test]

@@ -65,6 +65,12 @@ pub struct Table2Args {
     /// … or the velocity error exceeds this (m/s).
     #[arg(long, requires = "envelope_pos_m")]
     envelope_vel_m_s: Option<f64>,
+    /// The vehicles' airframe (issue 16): a preset (crazyflie, crazyflie-rotorpy3,
+    /// crazyflie-brushless, hummingbird), optionally with a payload in kg carried like the
+    /// vehicle's mass (`crazyflie+0.012`). The oracles search on it, TACO (Full) sends it to a
+    /// server started on full_airframe.json (or the one given).
+    #[arg(long)]
+    airframe: Option<String>,
 }
 
 /// What every experiment flying TACO shares: the models of the servers it starts, when replies
@@ -209,6 +215,7 @@ fn table2(a: Table2Args) -> Result<()> {
         oracle_adaptive_evals,
         envelope_pos_m,
         envelope_vel_m_s,
+        airframe,
     } = a;
     let cfg = EvalConfig {
         sets,
@@ -231,14 +238,31 @@ fn table2(a: Table2Args) -> Result<()> {
                 max_vel_err_m_s: v,
             }
         }),
+        airframe: airframe
+            .map(|s| taco_core::Airframe::parse_spec(&s))
+            .transpose()
+            .map_err(|e| anyhow::anyhow!("--airframe: {}", e.msg))?
+            .filter(|a| *a != taco_core::airframe::DEFAULT),
     };
     cfg.validate()?;
-    let servers = serve_methods(&cfg.methods, &given.0, allow_remote, &models_dir)?;
+    let servers = serve_methods(
+        &cfg.methods,
+        &given.0,
+        allow_remote,
+        &models_dir,
+        cfg.airframe.is_some(),
+    )?;
     let table = run_table2(&cfg, &servers.urls, &progress_bar())?;
     drop(servers);
     println!(
-        "Table II: {} trajectories per set, seed {}, replies applied {} ms after each request\n",
-        cfg.trajectories, cfg.seed, cfg.latency_ms
+        "Table II: {} trajectories per set, seed {}, replies applied {} ms after each request{}\n",
+        cfg.trajectories,
+        cfg.seed,
+        cfg.latency_ms,
+        cfg.airframe.map_or(String::new(), |a| format!(
+            ", airframe {a:?} (thrust-to-weight {:.2})",
+            a.thrust_to_weight()
+        ))
     );
     print!("{}", table.markdown());
     println!("\nmean position error over the flight, m (crashes: error > 5 m, excluded)");
