@@ -245,19 +245,31 @@ pub fn adapt_response(out: AdaptOutcome, queue: Duration) -> pb::AdaptTrajectory
     }
 }
 
-pub fn optimize_response(out: OptimizeOutcome, queue: Duration) -> pb::OptimizeGainsResponse {
+/// The answer of `model` (its `name version`).
+pub fn optimize_response(
+    out: OptimizeOutcome,
+    queue: Duration,
+    model: &str,
+) -> pb::OptimizeGainsResponse {
     let OptimizeOutcome { choices, work } = out;
     pb::OptimizeGainsResponse {
         choices: choices.into_iter().map(choice_to_pb).collect(),
         timing: Some(timing_to_pb(queue, &work)),
+        model: model.into(),
     }
 }
 
-pub fn predict_response(out: PredictOutcome, queue: Duration) -> pb::PredictPerformanceResponse {
+/// The answer of `model` (its `name version`).
+pub fn predict_response(
+    out: PredictOutcome,
+    queue: Duration,
+    model: &str,
+) -> pb::PredictPerformanceResponse {
     let PredictOutcome { measures, work } = out;
     pb::PredictPerformanceResponse {
         measures: measures.iter().map(measures_to_pb).collect(),
         timing: Some(timing_to_pb(queue, &work)),
+        model: model.into(),
     }
 }
 
@@ -308,6 +320,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         search_modes: search_modes.iter().map(search_mode_info_to_pb).collect(),
         selection_rules: selection_rules.iter().map(selection_info_to_pb).collect(),
         airframes: Some(airframes_to_pb(airframes)),
+        hosted_models: Vec::new(),
     }
 }
 

@@ -25,8 +25,17 @@ struct Args {
     #[command(subcommand)]
     command: Option<Command>,
     /// Model metadata file (`X.json`, next to its `X.onnx`), relative to the current directory.
-    #[arg(long, env = "TACO_MODEL", default_value = "models/full.json")]
-    model: PathBuf,
+    /// Repeat it (or separate by commas) to host several models: a request goes to the first
+    /// one whose airframes hold all its vehicles (e.g. `--model models/full.json --model
+    /// models/full_airframe.json`: the Crazyflies on Full, other airframes on the
+    /// multi-airframe model).
+    #[arg(
+        long,
+        env = "TACO_MODEL",
+        default_value = "models/full.json",
+        value_delimiter = ','
+    )]
+    model: Vec<PathBuf>,
     /// Address to listen on; port 0 picks a free port.
     #[arg(long, env = "TACO_LISTEN", default_value = "127.0.0.1:50051")]
     listen: String,
@@ -388,23 +397,28 @@ fn main() -> ExitCode {
     } else {
         args.threads
     };
-    let engine = match Engine::load(&args.model, threads, config) {
-        Ok(e) => e,
-        Err(e) => {
-            eprintln!(
-                "taco-server: cannot start with model {}: {e}\n(choose the model with --model PATH or TACO_MODEL)",
-                args.model.display()
-            );
-            return ExitCode::from(2);
-        }
-    };
-    tracing::info!(
-        model = %args.model.display(),
-        name = %engine.info().name,
-        version = %engine.info().version,
-        onnx_threads = threads,
-        "model loaded"
-    );
+    let mut engines = Vec::with_capacity(args.model.len());
+    for path in &args.model {
+        let engine = match Engine::load(path, threads, config) {
+            Ok(e) => e,
+            Err(e) => {
+                eprintln!(
+                    "taco-server: cannot start with model {}: {e}\n(choose the model with --model PATH or TACO_MODEL)",
+                    path.display()
+                );
+                return ExitCode::from(2);
+            }
+        };
+        tracing::info!(
+            model = %path.display(),
+            name = %engine.info().name,
+            version = %engine.info().version,
+            airframes = ?engine.info().airframes.presets,
+            onnx_threads = threads,
+            "model loaded"
+        );
+        engines.push(engine);
+    }
     let tls = match (&args.tls_cert, &args.tls_key) {
         (Some(c), Some(k)) => match (read_file(c, "TLS certificate"), read_file(k, "TLS key")) {
             (Ok(cert_chain), Ok(key)) => Some(taco_server::server::TlsPem { cert_chain, key }),
@@ -453,7 +467,12 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(run(&args.listen, args.metrics_listen, engine, serve_config)) {
+    match runtime.block_on(run(
+        &args.listen,
+        args.metrics_listen,
+        engines,
+        serve_config,
+    )) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("taco-server: {e}");
@@ -465,7 +484,7 @@ fn main() -> ExitCode {
 async fn run(
     listen: &str,
     metrics_listen: Option<SocketAddr>,
-    engine: Engine,
+    engines: Vec<Engine>,
     config: ServeConfig,
 ) -> Result<(), String> {
     // Install the signal handlers before announcing the address: a SIGINT/SIGTERM that
@@ -491,7 +510,7 @@ async fn run(
             .map_err(|e| format!("writing to stdout: {e}"))?;
     }
     tracing::info!(%addr, tls, auth, "serving taco.v1.GainTuner, grpc.health.v1.Health, reflection");
-    taco_server::serve(engine, config, listener, shutdown)
+    taco_server::serve(engines, config, listener, shutdown)
         .await
         .map_err(|e| e.to_string())
 }

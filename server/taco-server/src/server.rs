@@ -110,10 +110,11 @@ pub const MAX_REQUEST_BYTES: usize = 64 << 20;
 /// The service name health reports for the tuner (`taco.v1.GainTuner`).
 pub const SERVICE_NAME: &str = <GainTunerServer<TunerService> as tonic::server::NamedService>::NAME;
 
-/// Serves on `listener` until `shutdown` completes; then reports NOT_SERVING, stops
-/// accepting, and drains in-flight requests (at most `shutdown_grace`).
+/// Serves the models of `engines` (routing order, see [`crate::service`]) on `listener` until
+/// `shutdown` completes; then reports NOT_SERVING, stops accepting, and drains in-flight
+/// requests (at most `shutdown_grace`).
 pub async fn serve(
-    engine: Engine,
+    engines: Vec<Engine>,
     config: ServeConfig,
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
@@ -123,7 +124,7 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let tuner = TunerService::new(engine, config.max_pending.max(1), config.max_batch_time)
+    let tuner = TunerService::new(engines, config.max_pending.max(1), config.max_batch_time)
         .map_err(ServeError::Engine)?;
     let auth = BearerAuth::new(config.auth_token.as_deref());
     let flag = tuner.shutdown_flag();

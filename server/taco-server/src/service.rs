@@ -1,5 +1,11 @@
 //! The tonic implementation of `taco.v1.GainTuner`: converts, queues the work on the engine
-//! thread ([`Batcher`]), maps errors. No domain logic here.
+//! thread ([`Batcher`]) of the model that serves the request's airframes, maps errors. No
+//! domain logic here.
+//!
+//! Several models (issue 16): each hosted model has its own engine thread; a request goes to
+//! the first model, in the order given, whose airframe ranges hold every vehicle of it (a
+//! vehicle naming no airframe is the Crazyflie 2.0), so a single-airframe Full model first and
+//! a multi-airframe model second serve the Crazyflies on the first and the rest on the second.
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -18,6 +24,8 @@ use crate::convert;
 use crate::engine::{Engine, Limits};
 use crate::error::{ServerError, code_name};
 use crate::metrics;
+use taco_core::{Airframe, FieldError};
+use taco_tuner::api::AirframeInfo;
 
 /// Set once shutdown begins; requests arriving afterwards get UNAVAILABLE and open streams
 /// end with UNAVAILABLE.
@@ -47,15 +55,34 @@ impl ShutdownFlag {
     }
 }
 
-/// The GainTuner service. Cheap to clone; all clones share one engine thread.
+/// The GainTuner service. Cheap to clone; all clones share the engine threads.
 #[derive(Debug, Clone)]
 pub struct TunerService {
-    batcher: Batcher,
+    hosted: Arc<[Hosted]>,
     limits: Limits,
+    /// The first model's info, the others' under `hosted_models`.
     info: Arc<pb::ModelInfo>,
     pending: Arc<Semaphore>,
     max_pending: usize,
     shutdown: Arc<ShutdownFlag>,
+}
+
+/// One hosted model: its engine thread and the airframes it serves.
+#[derive(Debug)]
+struct Hosted {
+    batcher: Batcher,
+    name: String,
+    /// `name version`, what a response's `model` says.
+    label: String,
+    airframes: AirframeInfo,
+}
+
+impl Hosted {
+    fn serves(&self, a: Option<&Airframe>) -> Result<(), FieldError> {
+        self.airframes
+            .bounds
+            .check(a.unwrap_or(&taco_core::airframe::DEFAULT))
+    }
 }
 
 /// The deadline a client set with `grpc-timeout`, if any.
@@ -67,19 +94,42 @@ fn deadline(md: &MetadataMap, arrived: Instant) -> Option<Instant> {
 }
 
 impl TunerService {
-    /// `max_pending`: requests queued or running at once; more get RESOURCE_EXHAUSTED.
-    /// `max_batch_time`: predicted work of one coalesced batch.
+    /// `engines`: the hosted models in routing order (at least one; the first one's limits
+    /// apply). `max_pending`: requests queued or running at once, all models together; more
+    /// get RESOURCE_EXHAUSTED. `max_batch_time`: predicted work of one coalesced batch.
     pub fn new(
-        engine: Engine,
+        engines: Vec<Engine>,
         max_pending: usize,
         max_batch_time: Duration,
     ) -> std::io::Result<Self> {
-        let limits = *engine.limits();
-        let info = Arc::new(convert::model_info_to_pb(engine.info()));
+        let first = engines.first().ok_or_else(|| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "no model to serve")
+        })?;
+        let limits = *first.limits();
+        let mut infos: Vec<pb::ModelInfo> = engines
+            .iter()
+            .map(|e| convert::model_info_to_pb(e.info()))
+            .collect();
+        let mut info = infos.remove(0);
+        info.hosted_models = infos;
+        let hosted = engines
+            .into_iter()
+            .map(|e| {
+                let name = e.info().name.clone();
+                let label = format!("{} {}", e.info().name, e.info().version);
+                let airframes = e.info().airframes.clone();
+                Ok(Hosted {
+                    batcher: Batcher::spawn(e, max_batch_time)?,
+                    name,
+                    label,
+                    airframes,
+                })
+            })
+            .collect::<std::io::Result<Vec<_>>>()?;
         Ok(Self {
-            batcher: Batcher::spawn(engine, max_batch_time)?,
+            hosted: hosted.into(),
             limits,
-            info,
+            info: Arc::new(info),
             pending: Arc::new(Semaphore::new(max_pending)),
             max_pending,
             shutdown: Arc::default(),
@@ -90,9 +140,56 @@ impl TunerService {
         self.shutdown.clone()
     }
 
-    /// Queues a job built by `make` and waits for its answer and queue time.
+    /// The first hosted model that serves every airframe of a request (`field(i)` names the
+    /// airframe of its i-th vehicle or row); else INVALID_ARGUMENT naming the first airframe no
+    /// model serves, or saying that no one model serves them all together.
+    fn route<'a>(
+        &self,
+        airframes: impl Iterator<Item = Option<&'a Airframe>> + Clone,
+        field: impl Fn(usize) -> String,
+    ) -> Result<&Hosted, ServerError> {
+        if let Some(h) = self
+            .hosted
+            .iter()
+            .find(|h| airframes.clone().all(|a| h.serves(a).is_ok()))
+        {
+            return Ok(h);
+        }
+        for (i, a) in airframes.enumerate() {
+            let refusals: Vec<FieldError> = self
+                .hosted
+                .iter()
+                .filter_map(|h| h.serves(a).err())
+                .collect();
+            if refusals.len() == self.hosted.len() {
+                let e = refusals[0].clone().under(&field(i));
+                let names: Vec<&str> = self.hosted.iter().map(|h| h.name.as_str()).collect();
+                return Err(ServerError::invalid(
+                    e.field,
+                    format!(
+                        "{} (no hosted model serves this airframe; hosted: {}, see GetModelInfo \
+                         airframes)",
+                        e.msg,
+                        names.join(", ")
+                    ),
+                ));
+            }
+        }
+        Err(ServerError::invalid(
+            field(0)
+                .rsplit_once('[')
+                .map_or("vehicles", |(f, _)| f)
+                .to_string(),
+            "no one hosted model serves all of these airframes together: send them in separate \
+             requests",
+        ))
+    }
+
+    /// Queues a job built by `make` on `model`'s engine and waits for its answer and queue
+    /// time.
     async fn run<T>(
         &self,
+        model: &Hosted,
         arrived: Instant,
         deadline: Option<Instant>,
         make: impl FnOnce(Reply<T>) -> Job,
@@ -106,7 +203,7 @@ impl TunerService {
             ServerError::Overloaded(format!("more than {} requests pending", self.max_pending))
         })?;
         let (tx, rx) = oneshot::channel();
-        self.batcher.submit(Envelope {
+        model.batcher.submit(Envelope {
             job: make(tx),
             arrived,
             deadline,
@@ -122,7 +219,11 @@ impl TunerService {
         let sequence = msg.sequence;
         let result = async {
             let req = convert::stream_request(msg, &self.limits)?;
-            self.run(arrived, None, |tx| Job::Optimize(req, tx)).await
+            let model = self.route(req.vehicles.iter().map(|v| v.airframe.as_ref()), |_| {
+                "query.airframe".to_string()
+            })?;
+            self.run(model, arrived, None, |tx| Job::Optimize(req, tx))
+                .await
         }
         .await;
         metrics::request(
@@ -167,10 +268,13 @@ impl GainTuner for TunerService {
         let deadline = deadline(request.metadata(), arrived);
         let r = async {
             let req = convert::optimize_request(request.into_inner(), &self.limits)?;
+            let model = self.route(req.vehicles.iter().map(|v| v.airframe.as_ref()), |i| {
+                format!("vehicles[{i}].airframe")
+            })?;
             let (out, queued) = self
-                .run(arrived, deadline, |tx| Job::Optimize(req, tx))
+                .run(model, arrived, deadline, |tx| Job::Optimize(req, tx))
                 .await?;
-            Ok(convert::optimize_response(out, queued))
+            Ok(convert::optimize_response(out, queued, &model.label))
         }
         .await;
         finish("OptimizeGains", arrived, r).map(Response::new)
@@ -184,10 +288,13 @@ impl GainTuner for TunerService {
         let deadline = deadline(request.metadata(), arrived);
         let r = async {
             let rows = convert::predict_request(request.into_inner(), &self.limits)?;
+            let model = self.route(rows.iter().map(|r| r.query.airframe.as_ref()), |i| {
+                format!("rows[{i}].airframe")
+            })?;
             let (out, queued) = self
-                .run(arrived, deadline, |tx| Job::Predict(rows, tx))
+                .run(model, arrived, deadline, |tx| Job::Predict(rows, tx))
                 .await?;
-            Ok(convert::predict_response(out, queued))
+            Ok(convert::predict_response(out, queued, &model.label))
         }
         .await;
         finish("PredictPerformance", arrived, r).map(Response::new)
@@ -209,8 +316,11 @@ impl GainTuner for TunerService {
         let deadline = deadline(request.metadata(), arrived);
         let r = async {
             let req = convert::adapt_request(request.into_inner(), &self.limits)?;
+            // Trajectory adaptation is for the first model (the Crazyflie's, with a gradient).
             let (out, queued) = self
-                .run(arrived, deadline, |tx| Job::Adapt(Box::new(req), tx))
+                .run(&self.hosted[0], arrived, deadline, |tx| {
+                    Job::Adapt(Box::new(req), tx)
+                })
                 .await?;
             Ok(convert::adapt_response(out, queued))
         }

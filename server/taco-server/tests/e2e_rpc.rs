@@ -376,3 +376,86 @@ async fn cascade_mode_over_the_wire() {
     );
     assert!(msg.starts_with("budget.confirm_candidates"), "{msg}");
 }
+
+/// Several hosted models (issue 16): the single-airframe model answers the Crazyflies, the
+/// multi-airframe model the other airframes; a request no one model serves is refused naming
+/// the field.
+#[tokio::test]
+async fn several_models_route_by_airframe() {
+    use pb::vehicle_query::Airframe as Af;
+    let server = start(
+        "tiny_full.json",
+        &[
+            "--model",
+            fixture("tiny_full_airframe.json").to_str().unwrap(),
+        ],
+    );
+    let mut c = server.client().await;
+    let info = c
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.name, "full");
+    assert_eq!(info.airframes.as_ref().unwrap().presets, ["crazyflie"]);
+    assert_eq!(info.hosted_models.len(), 1);
+    let other = &info.hosted_models[0];
+    assert_eq!(other.name, "full_airframe");
+    assert_eq!(other.input_layout.len(), 96);
+    let a = other.airframes.as_ref().unwrap();
+    assert_eq!(a.presets, ["crazyflie", "hummingbird"]);
+    assert_eq!(a.ranges[0].name, "mass_kg");
+    assert_eq!((a.ranges[0].min, a.ranges[0].max), (0.03, 0.5));
+
+    let ask = |airframe: Option<Af>| pb::OptimizeGainsRequest {
+        vehicles: vec![pb::VehicleQuery {
+            airframe,
+            ..query("v", 0.1)
+        }],
+        budget: Some(small_budget()),
+        seed: Some(1),
+    };
+    let cf = c.optimize_gains(ask(None)).await.unwrap().into_inner();
+    assert!(cf.model.starts_with("full "), "{}", cf.model);
+    let hb = c
+        .optimize_gains(ask(Some(Af::AirframePreset("hummingbird".into()))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(hb.model.starts_with("full_airframe "), "{}", hb.model);
+    // Between the two presets: only the multi-airframe model serves it.
+    let mut mid = taco_proto::airframe_to_pb(&taco_core::airframe::HUMMINGBIRD);
+    mid.mass_kg = 0.2;
+    let r = c
+        .optimize_gains(ask(Some(Af::AirframeParams(mid))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(r.model.starts_with("full_airframe "), "{}", r.model);
+    // Outside every model's ranges: INVALID_ARGUMENT naming the parameter.
+    let s = c
+        .optimize_gains(ask(Some(Af::AirframePreset("crazyflie-brushless".into()))))
+        .await
+        .unwrap_err();
+    assert_eq!(s.code(), tonic::Code::InvalidArgument);
+    assert!(
+        s.message().starts_with("vehicles[0].airframe.mass_kg"),
+        "{}",
+        s.message()
+    );
+    assert!(
+        s.message().contains("full, full_airframe"),
+        "{}",
+        s.message()
+    );
+    // Unknown preset: refused by the conversion.
+    let s = c
+        .optimize_gains(ask(Some(Af::AirframePreset("typhoon".into()))))
+        .await
+        .unwrap_err();
+    assert!(
+        s.message().starts_with("vehicles[0].airframe_preset"),
+        "{}",
+        s.message()
+    );
+}
