@@ -98,6 +98,11 @@ struct Cli {
     /// Vehicle mass, kg (real vehicle; the simulated one is RotorPy's 0.030 kg).
     #[arg(long, default_value_t = 0.03)]
     mass_kg: f64,
+    /// The airframe the server tunes for (issue 16): a preset, optionally with a payload in kg
+    /// (`crazyflie+0.012`, `crazyflie-brushless`). Needs a server hosting a model that serves
+    /// it (GetModelInfo airframes); default: the Crazyflie 2.0.
+    #[arg(long)]
+    airframe: Option<String>,
     /// Initial (and fallback) gains: kp_x,kp_y,kp_z,kv_x,kv_y,kv_z,k_r,k_omega.
     #[arg(long)]
     gains: Option<Gains>,
@@ -233,6 +238,12 @@ fn budget(cli: &Cli) -> Option<BudgetRequest> {
 
 fn mission_config(cli: &Cli, mass_kg: f64) -> Result<MissionConfig> {
     let mut m = MissionConfig::new(mass_kg);
+    m.airframe = cli
+        .airframe
+        .as_deref()
+        .map(taco_core::Airframe::parse_spec)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--airframe: {}", e.msg))?;
     m.safety.fence_min_m = cli.fence_min_m;
     m.safety.fence_max_m = cli.fence_max_m;
     if !(cli.max_tilt_deg > 10.0 && cli.max_tilt_deg <= 90.0) {

@@ -85,6 +85,9 @@ pub struct MissionConfig {
     pub arm_s: f64,
     /// Net downward acceleration of a blind descent, m/s².
     pub blind_descent_accel_m_s2: f64,
+    /// The airframe sent with every tuning request (issue 16; `--airframe`); `None`: the
+    /// Crazyflie 2.0.
+    pub airframe: Option<taco_core::Airframe>,
 }
 
 impl MissionConfig {
@@ -105,6 +108,7 @@ impl MissionConfig {
             state_wait_s: 5.0,
             arm_s: 0.5,
             blind_descent_accel_m_s2: 0.2,
+            airframe: None,
         }
     }
 }
@@ -749,6 +753,7 @@ impl Mission {
 pub struct BridgeFleet {
     snapshot: Option<Snapshot>,
     applied: Option<Gains>,
+    airframe: Option<taco_core::Airframe>,
 }
 
 impl Fleet for BridgeFleet {
@@ -766,6 +771,10 @@ impl Fleet for BridgeFleet {
 
     fn apply_gains(&mut self, _i: usize, gains: &Gains) {
         self.applied = Some(*gains);
+    }
+
+    fn airframe(&self, _i: usize) -> Option<taco_core::Airframe> {
+        self.airframe
     }
 }
 
@@ -829,7 +838,10 @@ pub fn run<V: Vehicle, C: Clock, T: Tuner>(
     poses: Option<&PoseSlot>,
 ) -> MissionReport {
     let period = 1.0 / mission.config().control_rate_hz;
-    let mut fleet = BridgeFleet::default();
+    let mut fleet = BridgeFleet {
+        airframe: mission.config().airframe,
+        ..BridgeFleet::default()
+    };
     let t_start = clock.now_s();
     let mut k: u64 = 0;
     let mut overruns = 0;
