@@ -12,6 +12,7 @@ _CLIENT = ("TacoClient",)
 _MESSAGES = (
     "GAIN_NAMES",
     "MEASURE_NAMES",
+    "AIRFRAME_NAMES",
     "LOOKAHEAD_POINTS",
     "COEFFICIENTS_PER_AXIS",
     "vec3",
@@ -28,6 +29,7 @@ _MESSAGES = (
     "polynomial_piece",
     "piecewise_polynomial",
     "trajectory_reference",
+    "airframe_params",
     "vehicle_query",
     "prediction_row",
     "tune_request",

@@ -25,6 +25,24 @@ MEASURE_NAMES = (
     "mean_moment_nm",
     "terminal_pos_err_m",
 )
+#: taco_core::AIRFRAME_NAMES: the fields of taco.v1.Airframe, in order (the unit is the suffix).
+AIRFRAME_NAMES = (
+    "mass_kg",
+    "ixx_kg_m2",
+    "iyy_kg_m2",
+    "izz_kg_m2",
+    "arm_length_m",
+    "k_eta_n_s2",
+    "k_m_n_m_s2",
+    "k_d_kg",
+    "k_z_kg",
+    "k_h_kg_m",
+    "c_dx_n_s2_m2",
+    "c_dy_n_s2_m2",
+    "c_dz_n_s2_m2",
+    "tau_m_s",
+    "rotor_speed_max_rad_s",
+)
 LOOKAHEAD_POINTS = 21  # τ̄: t, t + 0.05 s, …, t + 1.0 s
 COEFFICIENTS_PER_AXIS = 8  # degree-7 polynomial pieces
 
@@ -226,6 +244,31 @@ def _set_reference(msg: Any, look: Any, trajectory: Any, time_s: float | None) -
         msg.trajectory.CopyFrom(trajectory_reference(trajectory, time_s or 0.0))
 
 
+def airframe_params(a: Any) -> pb.Airframe:
+    """An airframe's 15 parameters: a mapping by ``AIRFRAME_NAMES`` (all of them) or a sequence
+    in that order."""
+    if isinstance(a, pb.Airframe):
+        return a
+    if isinstance(a, Mapping):
+        missing = [n for n in AIRFRAME_NAMES if n not in a]
+        extra = [k for k in a if k not in AIRFRAME_NAMES]
+        if missing or extra:
+            raise ValueError(f"airframe: missing {missing}, unknown {extra}")
+        return pb.Airframe(**{n: float(a[n]) for n in AIRFRAME_NAMES})
+    return pb.Airframe(**dict(zip(AIRFRAME_NAMES, _floats(a, len(AIRFRAME_NAMES), "airframe"))))
+
+
+def _set_airframe(msg: Any, airframe: Any) -> None:
+    """A preset's name (str) or the parameters (``airframe_params``); None leaves it unset
+    (the Crazyflie 2.0)."""
+    if airframe is None:
+        return
+    if isinstance(airframe, str):
+        msg.airframe_preset = airframe
+    else:
+        msg.airframe_params.CopyFrom(airframe_params(airframe))
+
+
 def vehicle_query(
     vehicle_id: str,
     state: Any,
@@ -235,18 +278,21 @@ def vehicle_query(
     time_s: float | None = None,
     weights: Any = None,
     current_gains: Any = None,
+    airframe: Any = None,
 ) -> pb.VehicleQuery:
     """One vehicle's question: its state and one reference, a 21 × 3 ``lookahead`` or a
     ``trajectory`` (PiecewisePolynomial / pieces, sampled at ``time_s``; or a
     TrajectoryReference). ``weights``: 8 cost weights, the model's defaults when None.
     ``current_gains``: the gains the vehicle flies now (an anchor of the cascade and proposal
-    searches, and the cascade's warm start)."""
+    searches, and the cascade's warm start). ``airframe``: a preset's name
+    (``"hummingbird"``) or the 15 parameters (``airframe_params``); None is the Crazyflie 2.0."""
     q = pb.VehicleQuery(vehicle_id=vehicle_id, state=_state(state))
     _set_reference(q, lookahead, trajectory, time_s)
     if weights is not None:
         q.weights.CopyFrom(cost_weights(weights))
     if current_gains is not None:
         q.current_gains.CopyFrom(gains(current_gains))
+    _set_airframe(q, airframe)
     return q
 
 
@@ -257,10 +303,13 @@ def prediction_row(
     lookahead: Any = None,
     trajectory: Any = None,
     time_s: float | None = None,
+    airframe: Any = None,
 ) -> pb.PredictionRow:
-    """One PredictPerformance row: gains, state and one reference (as in ``vehicle_query``)."""
+    """One PredictPerformance row: gains, state, one reference and the airframe (as in
+    ``vehicle_query``)."""
     r = pb.PredictionRow(gains=_to_gains(gains), state=_state(state))
     _set_reference(r, lookahead, trajectory, time_s)
+    _set_airframe(r, airframe)
     return r
 
 

@@ -11,6 +11,7 @@ import pytest
 
 from conftest import Server
 from taco_client import (
+    AIRFRAME_NAMES,
     GAIN_NAMES,
     LOOKAHEAD_POINTS,
     MEASURE_NAMES,
@@ -205,6 +206,27 @@ def test_invalid_arguments_name_the_field(client, info):
     bad = prediction_row(mid_gains(info), hover_state(), lookahead=line_lookahead())
     bad.gains.kp_x = -1.0
     assert_invalid(lambda: client.predict_performance([bad]), "rows[0].gains.kp_x", "")
+    # An airframe the model does not serve (models/full.json: the Crazyflie 2.0 only), an
+    # unknown preset.
+    heavy = vehicle_query("hb", hover_state(), lookahead=line_lookahead(), airframe="hummingbird")
+    assert_invalid(
+        lambda: client.optimize_gains([heavy], budget=SMALL_BUDGET),
+        "vehicles[0].airframe.mass_kg",
+        "outside",
+    )
+    odd = vehicle_query("x", hover_state(), lookahead=line_lookahead(), airframe="typhoon")
+    assert_invalid(
+        lambda: client.optimize_gains([odd], budget=SMALL_BUDGET),
+        "vehicles[0].airframe_preset",
+        "unknown",
+    )
+    cf = dict(zip(AIRFRAME_NAMES, [0.03, 1.43e-5, 1.43e-5, 2.89e-5, 0.043, 2.3e-8, 7.8e-10,
+                                   1.02506e-6, 7.553e-7, 0, 0, 0, 0, 0.005, 2500.0]))
+    ok = vehicle_query("cf", hover_state(), lookahead=line_lookahead(), airframe=cf)
+    assert len(client.optimize_gains([ok], budget=SMALL_BUDGET).choices) == 1
+    assert [a for a in info.airframes.presets] == ["crazyflie"]
+    with pytest.raises(ValueError, match="missing"):
+        vehicle_query("x", hover_state(), lookahead=line_lookahead(), airframe={"mass_kg": 1})
     # The client-side builders check shapes before anything is sent.
     with pytest.raises(ValueError, match="21"):
         lookahead(line_lookahead()[:20])
