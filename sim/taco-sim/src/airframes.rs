@@ -118,15 +118,29 @@ impl AirframeFamily {
 
     /// One airframe of the family (the ranges in field order, one draw each).
     pub fn sample(&self, rng: &mut impl Rng) -> Result<Airframe, FieldError> {
+        self.compose(|r| draw(rng, r))
+    }
+
+    /// The corners of the family's box that bound every parameter (lowest and highest of each
+    /// parameter), as two airframes.
+    fn extremes(&self) -> Result<[Airframe; 2], FieldError> {
+        Ok([self.compose(|r| r[0])?, self.compose(|r| r[1])?])
+    }
+
+    /// The airframe with each range's value given by `pick` (called in field order: payload,
+    /// inertia, arm, k_eta, k_m, drag, τ_m, rotor speed).
+    fn compose(&self, mut pick: impl FnMut([f64; 2]) -> f64) -> Result<Airframe, FieldError> {
+        // The payload's factor on the inertias as in `Airframe::with_payload`, written out so
+        // that the product keeps the bits the datasets were generated with.
         let b = self.base_airframe()?;
-        let payload = draw(rng, self.payload_kg);
-        let inertia = (b.mass_kg + payload) / b.mass_kg * draw(rng, self.inertia_scale);
-        let arm = draw(rng, self.arm_scale);
-        let k_eta = draw(rng, self.k_eta_scale);
-        let k_m = draw(rng, self.k_m_scale);
-        let drag = draw(rng, self.drag_scale);
-        let tau = draw(rng, self.tau_m_s);
-        let speed = draw(rng, self.rotor_speed_max_scale);
+        let payload = pick(self.payload_kg);
+        let inertia = (b.mass_kg + payload) / b.mass_kg * pick(self.inertia_scale);
+        let arm = pick(self.arm_scale);
+        let k_eta = pick(self.k_eta_scale);
+        let k_m = pick(self.k_m_scale);
+        let drag = pick(self.drag_scale);
+        let tau = pick(self.tau_m_s);
+        let speed = pick(self.rotor_speed_max_scale);
         Ok(Airframe {
             mass_kg: b.mass_kg + payload,
             ixx_kg_m2: b.ixx_kg_m2 * inertia,
@@ -144,36 +158,6 @@ impl AirframeFamily {
             tau_m_s: tau,
             rotor_speed_max_rad_s: b.rotor_speed_max_rad_s * speed,
         })
-    }
-
-    /// The corners of the family's box that bound every parameter (lowest and highest of each
-    /// parameter), as two airframes.
-    fn extremes(&self) -> Result<[Airframe; 2], FieldError> {
-        let b = self.base_airframe()?;
-        let at = |k: usize| {
-            let pick = |r: [f64; 2]| r[k];
-            let payload = pick(self.payload_kg);
-            let inertia = (b.mass_kg + payload) / b.mass_kg * pick(self.inertia_scale);
-            let drag = pick(self.drag_scale);
-            Airframe {
-                mass_kg: b.mass_kg + payload,
-                ixx_kg_m2: b.ixx_kg_m2 * inertia,
-                iyy_kg_m2: b.iyy_kg_m2 * inertia,
-                izz_kg_m2: b.izz_kg_m2 * inertia,
-                arm_length_m: b.arm_length_m * pick(self.arm_scale),
-                k_eta_n_s2: b.k_eta_n_s2 * pick(self.k_eta_scale),
-                k_m_n_m_s2: b.k_m_n_m_s2 * pick(self.k_m_scale),
-                k_d_kg: b.k_d_kg * drag,
-                k_z_kg: b.k_z_kg * drag,
-                k_h_kg_m: b.k_h_kg_m * drag,
-                c_dx_n_s2_m2: b.c_dx_n_s2_m2 * drag,
-                c_dy_n_s2_m2: b.c_dy_n_s2_m2 * drag,
-                c_dz_n_s2_m2: b.c_dz_n_s2_m2 * drag,
-                tau_m_s: pick(self.tau_m_s),
-                rotor_speed_max_rad_s: b.rotor_speed_max_rad_s * pick(self.rotor_speed_max_scale),
-            }
-        };
-        Ok([at(0), at(1)])
     }
 }
 
