@@ -88,7 +88,10 @@ fn predict() -> pb::PredictPerformanceRequest {
                     pb::prediction_row::Reference::Trajectory(t)
                 }
             }),
-            airframe: None,
+            // Its parameters are doubles the mutations overwrite with NaN, ±∞, ±MAX, …
+            airframe: Some(pb::prediction_row::Airframe::AirframeParams(
+                taco_proto::airframe_to_pb(&taco_core::airframe::HUMMINGBIRD),
+            )),
         }],
     }
 }
