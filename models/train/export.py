@@ -65,13 +65,29 @@ def torch_predict(model: TacoMLP, x: np.ndarray, batch: int = 8192) -> np.ndarra
     return torch.cat(out).numpy()
 
 
+def output_scale(model: TacoMLP) -> np.ndarray:
+    """Per output, the standardisation σ_y that multiplies the network's float32 rounding: an
+    output c = z σ + μ is off by about σ·|Δz| (the multi-airframe model's commanded thrust
+    spans ±100 N), a log output c = exp(z σ + μ) − s by about |c| σ |Δz|."""
+    return model.y_std.double().numpy()
+
+
+def parity_scale(c: np.ndarray, scale: np.ndarray, log_outputs: np.ndarray) -> np.ndarray:
+    """The denominator of the parity error: max(1, |c|, σ) for a linear output, max(1, |c|) ·
+    max(1, σ) for a log output (taco-model's tests/common check_parity is the same)."""
+    a = np.maximum(1.0, np.abs(c))
+    return np.where(log_outputs, a * np.maximum(1.0, scale), np.maximum(a, scale))
+
+
 def check_parity(model: TacoMLP, path: str, batches: list[np.ndarray]) -> dict:
     """Compares onnxruntime with PyTorch on `batches`; raises unless every output satisfies
-    |c_ort − c_torch| ≤ PARITY_ATOL · (1 + |c_torch|) (float32 GEMMs accumulate in different
-    orders, so outputs of a few units differ by a few ulp)."""
+    |c_ort − c_torch| ≤ PARITY_ATOL · max(1, |c_torch|, output_scale) (float32 GEMMs accumulate
+    in different orders, so outputs differ by a few ulp of their scale)."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    scale = output_scale(model)
+    log_outputs = model.log_mask.numpy().astype(bool)
     worst_abs = worst_scaled = 0.0
     for x in batches:
         x = np.ascontiguousarray(x, dtype=np.float32)
@@ -82,12 +98,13 @@ def check_parity(model: TacoMLP, path: str, batches: list[np.ndarray]) -> dict:
                                f"expected {c_pt.shape} float32")
         diff = np.abs(c_ort.astype(np.float64) - c_pt)
         worst_abs = max(worst_abs, float(diff.max()))
-        worst_scaled = max(worst_scaled, float((diff / (1.0 + np.abs(c_pt))).max()))
+        worst_scaled = max(worst_scaled,
+                           float((diff / parity_scale(c_pt, scale, log_outputs)).max()))
     if not worst_scaled <= PARITY_ATOL:
         raise RuntimeError(f"{path}: onnxruntime differs from PyTorch by {worst_scaled:.3g} "
-                           f"(scaled by 1 + |c|) > {PARITY_ATOL}")
-    return {"max_abs_diff": worst_abs, "max_diff_over_1_plus_abs_c": worst_scaled,
-            "rows": int(sum(len(b) for b in batches))}
+                           f"(scaled by parity_scale) > {PARITY_ATOL}")
+    return {"max_abs_diff": worst_abs, "max_scaled_diff": worst_scaled,
+            "output_scale": scale.tolist(), "rows": int(sum(len(b) for b in batches))}
 
 
 def parity_batches(x_val: np.ndarray, gain_bounds, rng: np.random.Generator) -> list[np.ndarray]:
@@ -143,6 +160,10 @@ def write_fixture(model: TacoMLP, path: str, onnx_name: str, inputs: np.ndarray)
         "input_dim": int(inputs.shape[1]),
         "inputs": _f32_list(inputs),
         "outputs": _f32_list(outputs),
+        # Per output, σ_y and whether it is a log output (the parity error's scale,
+        # parity_scale).
+        "output_scale": output_scale(model).tolist(),
+        "log_outputs": model.log_mask.numpy().astype(bool).tolist(),
     }
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as f:

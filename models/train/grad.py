@@ -231,7 +231,10 @@ def check_grad(module: CostGrad, path: str, batches: list[tuple[np.ndarray, np.n
         upd("ort_vs_torch_c_scaled", (e_c / (1.0 + np.abs(c_ref))).max())
         e_j = np.abs(cost_o.astype(np.float64) - cost_ref)
         upd("ort_vs_torch_cost_abs", e_j.max())
-        upd("ort_vs_torch_cost_scaled", (e_j / (1.0 + np.abs(cost_ref))).max())
+        # J = Σ w_k c_k: the per-output bound C_ATOL·(1 + |c_k|) sums to
+        # C_ATOL·Σ |w_k| (1 + |c_k|), the scale of J's rounding.
+        j_scale = np.maximum((np.abs(w) * (1.0 + np.abs(c_ref))).sum(axis=1), 1.0)
+        upd("ort_vs_torch_cost_scaled", (e_j / j_scale).max())
         e_g = np.abs(dx_o.astype(np.float64) - dx_ref)
         upd("ort_vs_autograd_dcost_dx_abs", e_g.max())
         upd("ort_vs_autograd_dcost_dx_scaled", (e_g / row_scale).max())

@@ -126,6 +126,7 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     t0, t_train, step, done = time.time(), 0.0, 0, False
+    wall_before = 0.0  # wall time of the interrupted run's epochs (--continue)
     partial = os.path.join(args.run_dir, "partial.pt")
     if getattr(args, "continue_run", False) and os.path.isfile(partial):
         # An interrupted run of the same command: weights, optimizer, schedule position, the
@@ -139,6 +140,7 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
         gen.set_state(p["gen"])
         step, t_train = p["step"], p["t_train"]
         history[:] = p["history"]
+        wall_before = p.get("wall_s", history[-1]["elapsed_s"] if history else 0.0)
         log(f"continuing {partial} at step {step} of {total_steps} ({t_train:.0f} s trained)")
     while not done and step < total_steps:
         model.train()
@@ -173,9 +175,10 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
         torch.save({"state_dict": model.state_dict(), "opt": opt.state_dict(),
                     "gen": gen.get_state(), "step": step, "t_train": t_train,
                     "history": list(history), "steps_per_epoch": steps_per_epoch,
-                    "total_steps": total_steps}, partial + ".tmp")
+                    "total_steps": total_steps, "wall_s": wall_before + time.time() - t0},
+                   partial + ".tmp")
         os.replace(partial + ".tmp", partial)
-    return time.time() - t0, step
+    return wall_before + time.time() - t0, step
 
 
 def evaluate(model, val, penalty, baseline, w, rank=None) -> dict:

@@ -1,7 +1,8 @@
-//! Parity of the shipped models (models/{full,notraj,full_screen,full_m1..3}.json +
+//! Parity of the shipped models (models/{full,notraj,full_screen,full_m1..3,full_airframe}.json +
 //! models/fixtures/*_parity.json) with their PyTorch outputs; full_screen is the Full model's
 //! screening model (kind "full", named by full.json's `screen_model`), full_m1..3 the other
-//! members of its ensemble (named by full.json's `ensemble`).
+//! members of its ensemble (named by full.json's `ensemble`), full_airframe the multi-airframe
+//! model (issue 16).
 //!
 //! Until the trained models land, a missing model is reported and the test passes. A model
 //! that exists (json or onnx) must load and match its fixture, or the test fails.
@@ -25,6 +26,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
         ("full_m1", "full"),
         ("full_m2", "full"),
         ("full_m3", "full"),
+        ("full_airframe", "full_airframe"),
     ] {
         let json = dir.join(format!("{name}.json"));
         let onnx = dir.join(format!("{name}.onnx"));
@@ -65,7 +67,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
 #[test]
 fn shipped_models_match_pytorch() {
     let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
-    eprintln!("shipped models checked: {n}/6");
+    eprintln!("shipped models checked: {n}/7");
     let full = common::load(&common::manifest_dir().join("../full.json"));
     assert_eq!(
         full.metadata().screen_model.as_deref(),
@@ -94,6 +96,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
         ("full_m1", "full"),
         ("full_m2", "full"),
         ("full_m3", "full"),
+        ("full_airframe", "full_airframe"),
     ] {
         std::fs::copy(
             common::fixture(&format!("tiny_{src}.onnx")),
@@ -123,7 +126,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
 
 #[test]
 fn shipped_check_passes_on_a_complete_dir() {
-    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 6);
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 7);
 }
 
 #[test]

@@ -69,6 +69,26 @@ pub struct Parity {
     pub input_dim: usize,
     pub inputs: Vec<Vec<f64>>,
     pub outputs: Vec<Vec<f64>>,
+    /// Per output, the standardisation σ_y that multiplies the float32 rounding
+    /// (models/train/export.py `output_scale`), and which outputs are log-transformed; absent in
+    /// older fixtures (then the error is scaled by max(1, |c|)).
+    #[serde(default)]
+    pub output_scale: Option<Vec<f64>>,
+    #[serde(default)]
+    pub log_outputs: Option<Vec<bool>>,
+}
+
+impl Parity {
+    /// The parity error's denominator for output `k` with PyTorch value `c` (export.py
+    /// `parity_scale`): max(1, |c|, σ) for a linear output, max(1, |c|)·max(1, σ) for a log one.
+    pub fn scale(&self, k: usize, c: f64) -> f64 {
+        let a = c.abs().max(1.0);
+        match (&self.output_scale, &self.log_outputs) {
+            (Some(s), Some(log)) if log[k] => a * s[k].max(1.0),
+            (Some(s), _) => a.max(s[k]),
+            (None, _) => a,
+        }
+    }
 }
 
 pub fn read_parity(path: &Path) -> Parity {
@@ -78,7 +98,7 @@ pub fn read_parity(path: &Path) -> Parity {
         .unwrap_or_else(|e| panic!("parsing parity fixture {}: {e}", path.display()))
 }
 
-/// Tolerance of the parity checks: |ort − torch| ≤ 1e-5 · max(1, |torch|).
+/// Tolerance of the parity checks: |ort − torch| ≤ 1e-5 · [`Parity::scale`].
 pub const PARITY_TOL: f64 = 1e-5;
 
 /// Runs the fixture's inputs through `p` and compares with its (PyTorch) outputs; returns the
@@ -109,7 +129,7 @@ pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
     for (i, (got, want)) in c.iter().zip(&parity.outputs).enumerate() {
         assert_eq!(want.len(), 8, "{what}: fixture output row {i} length");
         for (k, (g, w)) in got.iter().zip(want).enumerate() {
-            let err = (f64::from(*g) - w).abs() / w.abs().max(1.0);
+            let err = (f64::from(*g) - w).abs() / parity.scale(k, *w);
             assert!(
                 err <= PARITY_TOL,
                 "{what}: row {i}, output {k} ({}): ort {g} vs torch {w} (scaled error {err:.2e} > {PARITY_TOL:.0e})",
