@@ -282,19 +282,6 @@ pub fn airframe_from_pb(a: pb::Airframe, field: &str) -> Result<Airframe> {
     Ok(out)
 }
 
-/// A preset's airframe by name ([`taco_core::airframe::preset`]), else an error naming `field`.
-pub fn airframe_preset_from_pb(name: &str, field: &str) -> Result<Airframe> {
-    taco_core::airframe::preset(name).ok_or_else(|| {
-        FieldError::new(
-            field,
-            format!(
-                "unknown preset {name:?} (known: {})",
-                taco_core::airframe::PRESETS.map(|(n, _)| n).join(", ")
-            ),
-        )
-    })
-}
-
 /// Domain query → wire (the inverse of [`vehicle_query_from_pb`] for valid queries; an airframe
 /// travels as its parameters).
 pub fn vehicle_query_to_pb(q: &VehicleQuery) -> pb::VehicleQuery {
@@ -509,7 +496,7 @@ pub fn vehicle_query_from_pb(q: pb::VehicleQuery) -> Result<VehicleQuery> {
             .transpose()?,
         airframe: match airframe {
             Some(pb::vehicle_query::Airframe::AirframePreset(n)) => {
-                Some(airframe_preset_from_pb(&n, "airframe_preset")?)
+                Some(taco_core::airframe::preset_named(&n, "airframe_preset")?)
             }
             Some(pb::vehicle_query::Airframe::AirframeParams(a)) => {
                 Some(airframe_from_pb(a, "airframe_params")?)
@@ -540,7 +527,7 @@ pub fn prediction_row_from_pb(r: pb::PredictionRow) -> Result<(Gains, VehicleQue
             current_gains: None,
             airframe: match airframe {
                 Some(pb::prediction_row::Airframe::AirframePreset(n)) => {
-                    Some(airframe_preset_from_pb(&n, "airframe_preset")?)
+                    Some(taco_core::airframe::preset_named(&n, "airframe_preset")?)
                 }
                 Some(pb::prediction_row::Airframe::AirframeParams(a)) => {
                     Some(airframe_from_pb(a, "airframe_params")?)

@@ -142,8 +142,7 @@ fn check_airframe(
     airframe: Option<&Airframe>,
     field: &str,
 ) -> Result<(), ServerError> {
-    let a = airframe.copied().unwrap_or(taco_core::airframe::DEFAULT);
-    info.bounds.check(&a).map_err(|e| {
+    info.check(airframe).map_err(|e| {
         let e = e.under(field);
         ServerError::invalid(
             e.field,

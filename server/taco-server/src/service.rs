@@ -77,14 +77,6 @@ struct Hosted {
     airframes: AirframeInfo,
 }
 
-impl Hosted {
-    fn serves(&self, a: Option<&Airframe>) -> Result<(), FieldError> {
-        self.airframes
-            .bounds
-            .check(a.unwrap_or(&taco_core::airframe::DEFAULT))
-    }
-}
-
 /// The deadline a client set with `grpc-timeout`, if any.
 fn deadline(md: &MetadataMap, arrived: Instant) -> Option<Instant> {
     md.get("grpc-timeout")
@@ -151,7 +143,7 @@ impl TunerService {
         if let Some(h) = self
             .hosted
             .iter()
-            .find(|h| airframes.clone().all(|a| h.serves(a).is_ok()))
+            .find(|h| airframes.clone().all(|a| h.airframes.check(a).is_ok()))
         {
             return Ok(h);
         }
@@ -159,7 +151,7 @@ impl TunerService {
             let refusals: Vec<FieldError> = self
                 .hosted
                 .iter()
-                .filter_map(|h| h.serves(a).err())
+                .filter_map(|h| h.airframes.check(a).err())
                 .collect();
             if refusals.len() == self.hosted.len() {
                 let e = refusals[0].clone().under(&field(i));

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use taco_core::AirframeBounds;
+use taco_core::{Airframe, AirframeBounds};
 use taco_core::{
     Answer, BudgetRequest, FieldError, GainBounds, Gains, NUM_MEASURES, Observation, SearchBudget,
     SearchMode, Selection, VehicleQuery,
@@ -241,6 +241,13 @@ impl AirframeInfo {
             .map(|(n, _)| n.to_string())
             .collect();
         Self { presets, bounds }
+    }
+
+    /// Whether the model serves `airframe` (`None`: [`taco_core::airframe::DEFAULT`]); the
+    /// error names the first parameter outside the bounds.
+    pub fn check(&self, airframe: Option<&Airframe>) -> Result<(), FieldError> {
+        self.bounds
+            .check(airframe.unwrap_or(&taco_core::airframe::DEFAULT))
     }
 }
 

@@ -13,6 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::FieldError;
 
+/// Standard gravity, m/s² (RotorPy's value; the simulator's and every thrust-to-weight ratio).
+pub const GRAVITY_M_S2: f64 = 9.81;
+
 /// Number of airframe parameters.
 pub const AIRFRAME_DIM: usize = 15;
 
@@ -185,15 +188,7 @@ impl Airframe {
             Some((n, p)) => (n, Some(p)),
             None => (spec, None),
         };
-        let base = preset(name.trim()).ok_or_else(|| {
-            FieldError::new(
-                "airframe",
-                format!(
-                    "unknown preset {name:?} (known: {})",
-                    PRESETS.map(|(n, _)| n).join(", ")
-                ),
-            )
-        })?;
+        let base = preset_named(name.trim(), "airframe")?;
         let Some(p) = payload else { return Ok(base) };
         let kg: f64 = p.trim().trim_end_matches("kg").parse().map_err(|_| {
             FieldError::new("airframe", format!("payload {p:?} is not a number of kg"))
@@ -207,9 +202,9 @@ impl Airframe {
         Ok(base.with_payload(kg))
     }
 
-    /// Ratio of the rotors' full thrust to the weight, 4 k_eta Ω_max² / (m g) with g = 9.81.
+    /// Ratio of the rotors' full thrust to the weight, 4 k_eta Ω_max² / (m g).
     pub fn thrust_to_weight(&self) -> f64 {
-        4.0 * self.k_eta_n_s2 * self.rotor_speed_max_rad_s.powi(2) / (self.mass_kg * 9.81)
+        4.0 * self.k_eta_n_s2 * self.rotor_speed_max_rad_s.powi(2) / (self.mass_kg * GRAVITY_M_S2)
     }
 }
 
@@ -303,6 +298,19 @@ pub fn preset(name: &str) -> Option<Airframe> {
         .iter()
         .find(|(n, _)| *n == canonical)
         .map(|(_, a)| *a)
+}
+
+/// [`preset`], or an error naming `field` that lists the known presets.
+pub fn preset_named(name: &str, field: &str) -> Result<Airframe, FieldError> {
+    preset(name).ok_or_else(|| {
+        FieldError::new(
+            field,
+            format!(
+                "unknown preset {name:?} (known: {})",
+                PRESETS.map(|(n, _)| n).join(", ")
+            ),
+        )
+    })
 }
 
 /// The admissible range of every airframe parameter, [lo, hi] in [`AIRFRAME_NAMES`] order: a

@@ -14,6 +14,8 @@ use serde::{Deserialize, Serialize};
 use taco_core::FieldError;
 use taco_core::airframe::{self, Airframe};
 
+use crate::datagen::uniform;
+
 /// One family: a preset and the ranges its parameters are drawn from (uniform in each range;
 /// `scale` ranges multiply the preset's value).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -57,14 +59,6 @@ fn check_range(name: &str, [lo, hi]: [f64; 2], min: f64) -> Result<(), FieldErro
     }
 }
 
-fn draw(rng: &mut impl Rng, [lo, hi]: [f64; 2]) -> f64 {
-    if lo == hi {
-        lo
-    } else {
-        rng.random_range(lo..hi)
-    }
-}
-
 impl AirframeFamily {
     /// A family of `base` with no variation (every draw is the preset).
     pub fn fixed(base: &str) -> Self {
@@ -87,8 +81,7 @@ impl AirframeFamily {
 
     /// The preset this family varies; an unknown name is an error naming `base`.
     pub fn base_airframe(&self) -> Result<Airframe, FieldError> {
-        airframe::preset(&self.base)
-            .ok_or_else(|| FieldError::new("base", format!("unknown preset `{}`", self.base)))
+        airframe::preset_named(&self.base, "base")
     }
 
     /// Every range ordered and finite, the scales > 0, the payload ≥ 0; the error names the
@@ -118,7 +111,7 @@ impl AirframeFamily {
 
     /// One airframe of the family (the ranges in field order, one draw each).
     pub fn sample(&self, rng: &mut impl Rng) -> Result<Airframe, FieldError> {
-        self.compose(|r| draw(rng, r))
+        self.compose(|r| uniform(rng, r))
     }
 
     /// The corners of the family's box that bound every parameter (lowest and highest of each

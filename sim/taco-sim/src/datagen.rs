@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 use taco_core::layout::{
     CONTROL_DT_S, HORIZON_STEPS, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, Lookahead, OBS_DIM,
 };
-use taco_core::{AIRFRAME_DIM, Gains, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
+use taco_core::{AIRFRAME_DIM, Airframe, Gains, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
 
 use crate::airframes::AirframeSampling;
 use crate::batch::{BatchSim, VehicleSetup, VehicleStatus};
@@ -339,11 +339,10 @@ pub fn run_airframe(
     cfg: &DatagenConfig,
     sampling: &AirframeSampling,
     k: u64,
-) -> Result<VehicleParams, SimError> {
-    let a = sampling
+) -> Result<Airframe, SimError> {
+    sampling
         .sample(&mut stream(cfg.seed, AIRFRAME_SALT, k))
-        .map_err(|e| e.under("airframes"))?;
-    Ok(VehicleParams::from_airframe(&a))
+        .map_err(|e| SimError::from(e.under("airframes")))
 }
 
 fn stream(seed: u64, salt: u64, index: u64) -> ChaCha8Rng {
@@ -352,7 +351,8 @@ fn stream(seed: u64, salt: u64, index: u64) -> ChaCha8Rng {
     rng
 }
 
-fn uniform(rng: &mut impl Rng, [lo, hi]: [f64; 2]) -> f64 {
+/// Uniform in [lo, hi) (lo itself when the range is empty).
+pub(crate) fn uniform(rng: &mut impl Rng, [lo, hi]: [f64; 2]) -> f64 {
     if lo == hi {
         lo
     } else {
@@ -716,19 +716,14 @@ pub fn generate_with<P: GainPolicy>(
     while at < range.end {
         let k = at / n;
         let end = ((k + 1) * n).min(range.end);
+        let airframe = run_airframe(cfg, sampling, k)?;
         let part_cfg = DatagenConfig {
-            vehicle: run_airframe(cfg, sampling, k)?,
+            vehicle: VehicleParams::from_airframe(&airframe),
             airframes: None,
             ..cfg.clone()
         };
         let mut part = generate_one_airframe(&part_cfg, at..end, policy)?;
-        let features = part_cfg
-            .vehicle
-            .airframe()
-            .expect("drawn from the airframe family")
-            .to_array()
-            .map(|v| v as f32);
-        part.airframe = vec![features; part.len()];
+        part.airframe = vec![airframe.to_array().map(|v| v as f32); part.len()];
         out.append(part);
         at = end;
     }
@@ -850,17 +845,14 @@ mod tests {
         let bounds = sampling.bounds().unwrap();
         for (k, run) in all.airframe.chunks(8).enumerate() {
             assert!(run.iter().all(|a| a == &run[0]));
-            let a = run_airframe(&cfg, &sampling, k as u64)
-                .unwrap()
-                .airframe()
-                .unwrap();
+            let a = run_airframe(&cfg, &sampling, k as u64).unwrap();
             bounds.check(&a).unwrap();
             assert_eq!(run[0], a.to_array().map(|v| v as f32));
         }
         assert!(all.airframe.chunks(8).any(|r| r[0] != all.airframe[0]));
         // Run 0's samples are exactly the single-airframe dataset of that vehicle.
         let single = DatagenConfig {
-            vehicle: run_airframe(&cfg, &sampling, 0).unwrap(),
+            vehicle: VehicleParams::from_airframe(&run_airframe(&cfg, &sampling, 0).unwrap()),
             airframes: None,
             ..cfg.clone()
         };

@@ -7,8 +7,7 @@ use serde::{Deserialize, Serialize};
 use taco_core::FieldError;
 use taco_core::airframe::{self, Airframe};
 
-/// Standard gravity used by RotorPy, m/s².
-pub const GRAVITY_M_S2: f64 = 9.81;
+pub use taco_core::airframe::GRAVITY_M_S2;
 
 /// Physical parameters of a quadrotor with four rotors whose axes are the body +z axis.
 ///

@@ -78,12 +78,8 @@ impl DatagenArgs {
             cfg.closed_loop_fraction = f;
         }
         if let Some(name) = &self.preset {
-            cfg.vehicle = VehicleParams::preset(name).with_context(|| {
-                format!(
-                    "--preset: unknown preset `{name}` (known: {})",
-                    taco_core::airframe::PRESETS.map(|(n, _)| n).join(", ")
-                )
-            })?;
+            cfg.vehicle =
+                VehicleParams::from_airframe(&taco_core::airframe::preset_named(name, "--preset")?);
         }
         match self.airframes.as_deref() {
             None => {}
