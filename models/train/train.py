@@ -18,6 +18,13 @@ closed-loop states of `taco-sim datagen --closed-loop-fraction`). The model keep
 normalisation, target transform and output range, so its training space is unchanged: the crash
 penalty is the model's output maximum and the new training targets are clipped to its output
 range (a non-crashed sample worse than a crash counts as a crash).
+
+Ranking loss (`--group-data DIR... --rank-loss-weight λ`): datasets of `--gains-per-state G`
+(G consecutive rows share one state and differ only in the gains) join the training rows, and
+each step adds λ times a within-state loss on their groups: the mean squared error of the
+*centred* log cost, ((log Ĵᵢ − mean_group log Ĵ) − (log Jᵢ − mean_group log J))², with
+J = wᵀc (+ 1 % of the median J). The state's overall difficulty cancels out of it, so it
+trains exactly what the gain search uses: how J changes with the gains at one state.
 """
 
 from __future__ import annotations
@@ -46,6 +53,13 @@ def parse_args(argv=None):
     p.add_argument("--data", required=True, nargs="+",
                    help="training dataset folder(s) (taco-sim datagen / taco-dagger; several are "
                         "concatenated in order)")
+    p.add_argument("--group-data", nargs="*", default=[],
+                   help="training datasets of --gains-per-state G > 1 whose groups also enter "
+                        "the ranking loss (see --rank-loss-weight)")
+    p.add_argument("--group-limit", type=int,
+                   help="use only the first GROUP_LIMIT rows of each --group-data dataset")
+    p.add_argument("--rank-loss-weight", type=float, default=0.0,
+                   help="weight λ of the within-state centred log-J loss on --group-data")
     p.add_argument("--val", required=True, help="held-out validation dataset folder")
     p.add_argument("--rank", help="ranking dataset folder (--gains-per-state > 1)")
     p.add_argument("--limit", type=int, help="use only the first LIMIT training samples")
@@ -108,7 +122,30 @@ def z_loss(model: TacoMLP, x: torch.Tensor, z: torch.Tensor, batch: int = 8192) 
     return total / z.numel()
 
 
-def fit(model, x_tr, z_tr, x_val, z_val, args, history):
+class RankLoss:
+    """The within-state ranking loss on groups of G rows (module docstring): centred log J."""
+
+    def __init__(self, model: TacoMLP, c_groups: np.ndarray, g: int, w, weight: float):
+        self.g, self.weight = g, weight
+        self.w = torch.as_tensor(np.asarray(w, dtype=np.float32))
+        j = c_groups.astype(np.float64) @ np.asarray(w, dtype=np.float64)
+        self.eps = float(0.01 * np.median(j))
+        self.model = model
+
+    def log_j_centred(self, c: torch.Tensor) -> torch.Tensor:
+        lj = torch.log(c @ self.w + self.eps).view(-1, self.g)
+        return lj - lj.mean(dim=1, keepdim=True)
+
+    def __call__(self, z_pred: torch.Tensor, c_true: torch.Tensor) -> torch.Tensor:
+        m = self.model
+        y = z_pred * m.y_std + m.y_mean
+        c = torch.where(m.log_mask, torch.exp(torch.minimum(y, m.y_cap)) - m.shift, y)
+        c = torch.minimum(torch.maximum(c, m.c_min), m.c_max)
+        return ((self.log_j_centred(c) - self.log_j_centred(c_true)) ** 2).mean()
+
+
+def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=None,
+        c_groups=None):
     """Adam over `args.epochs` epochs with a warm-up + cosine LR schedule; appends one record
     per epoch to `history`.
 
@@ -117,8 +154,18 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
     ends on time with a fully annealed LR even on a loaded machine (the epochs actually run are
     recorded). The per-epoch validation pass is not counted in the budget, so that runs of
     different sizes get the same training compute per sample.
+
+    With `rank_loss`, rows from `n_plain` on are groups of `rank_loss.g` (one state each, true
+    measures `c_groups`): each batch takes whole groups in proportion to their share of the
+    rows and adds the ranking loss on them.
     """
     n = len(x_tr)
+    g = rank_loss.g if rank_loss is not None else 1
+    n_plain = n if n_plain is None else n_plain
+    n_groups = (n - n_plain) // g
+    per_batch_groups = round(args.batch * (n - n_plain) / n / g) if n_groups else 0
+    per_batch_plain = args.batch - per_batch_groups * g
+    c_groups_t = torch.from_numpy(c_groups) if c_groups is not None else None
     steps_per_epoch = math.ceil(n / args.batch)
     total_steps = args.epochs * steps_per_epoch
     warmup = min(args.warmup_steps, max(1, total_steps // 20))  # short runs: 5 % warm-up
@@ -144,10 +191,11 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
         log(f"continuing {partial} at step {step} of {total_steps} ({t_train:.0f} s trained)")
     while not done and step < total_steps:
         model.train()
-        perm = torch.randperm(n, generator=gen)
-        run, seen = 0.0, 0
+        perm = torch.randperm(n_plain, generator=gen)
+        gperm = torch.randperm(n_groups, generator=gen) if n_groups else None
+        run, seen, run_rank = 0.0, 0, 0.0
         t_epoch = time.time()
-        for i in range(0, n, args.batch):
+        for k in range(steps_per_epoch):
             progress = max(step / total_steps, (t_train + time.time() - t_epoch) / budget)
             if progress >= 1.0:
                 done = True
@@ -155,18 +203,31 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history):
             lr = args.lr * lr_factor(progress, step, warmup, args.lr_final)
             for group in opt.param_groups:
                 group["lr"] = lr
-            idx = perm[i:i + args.batch]
-            loss = ((model.normalized(x_tr[idx]) - z_tr[idx]) ** 2).mean()
+            idx = perm[k * per_batch_plain:(k + 1) * per_batch_plain]
+            if gperm is not None:
+                grp = gperm[k * per_batch_groups:(k + 1) * per_batch_groups]
+                rows = (n_plain + grp[:, None] * g + torch.arange(g)).reshape(-1)
+                idx = torch.cat([idx, rows])
+            if len(idx) == 0:
+                break
+            z_pred = model.normalized(x_tr[idx])
+            loss = mse = ((z_pred - z_tr[idx]) ** 2).mean()
+            if gperm is not None and len(grp):
+                nr = len(rows)
+                rl = rank_loss(z_pred[-nr:], c_groups_t[rows - n_plain])
+                run_rank += rl.item() * len(idx)
+                loss = loss + rank_loss.weight * rl
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
-            run += loss.item() * len(idx)
+            run += mse.item() * len(idx)
             seen += len(idx)
         t_train += time.time() - t_epoch
         if seen == 0:
             break
         rec = {"epoch": round(step / steps_per_epoch, 3), "train_loss": run / seen,
+               **({"train_rank_loss": run_rank / seen} if rank_loss is not None else {}),
                "val_loss": z_loss(model, x_val, z_val), "lr_end": lr,
                "train_s": round(t_train, 1), "elapsed_s": round(time.time() - t0, 1)}
         history.append(rec)
@@ -257,8 +318,33 @@ def main(argv=None) -> dict:
     verify = not args.no_verify
     log(f"loading {args.data} ({args.model})")
     train = D.concat([D.load_dataset(p, args.model, verify, args.limit) for p in args.data])
+    n_plain, group_g = train.samples, None
+    if args.group_data:
+        groups = [D.load_dataset(p, args.model, verify, args.group_limit)
+                  for p in args.group_data]
+        sizes = {ds.gains_per_state for ds in groups}
+        if len(sizes) != 1 or min(sizes) < 2:
+            raise SystemExit(f"--group-data: every dataset needs the same --gains-per-state "
+                             f"G > 1, got {sorted(sizes)}")
+        group_g = sizes.pop()
+        for ds in groups:
+            if ds.samples % group_g:
+                raise SystemExit(f"{ds.path}: {ds.samples} rows are not whole groups of "
+                                 f"{group_g}")
+        train = D.concat([train, *groups])
+        del groups
+        log(f"{train.samples - n_plain} grouped rows ({group_g} gains per state)")
+    elif args.rank_loss_weight:
+        raise SystemExit("--rank-loss-weight needs --group-data")
     if args.bootstrap:
-        pick = np.random.default_rng(args.seed).integers(0, train.samples, train.samples)
+        # Rows resampled with replacement; grouped rows as whole groups (a group is one state).
+        rng = np.random.default_rng(args.seed)
+        pick = rng.integers(0, n_plain, n_plain)
+        if group_g:
+            n_groups = (train.samples - n_plain) // group_g
+            g_pick = rng.integers(0, n_groups, n_groups)
+            pick = np.concatenate([pick, (n_plain + g_pick[:, None] * group_g
+                                          + np.arange(group_g)).reshape(-1)])
         train = D.Dataset(path=train.path, manifest={**train.manifest, "bootstrap_seed": args.seed},
                           x=train.x[pick], measures=train.measures[pick],
                           crashed=train.crashed[pick], traj_kind=train.traj_kind[pick])
@@ -325,6 +411,15 @@ def main(argv=None) -> dict:
         model.load_state_dict(ckpt["state_dict"])
         history = ckpt["history"]
         log(f"resumed {args.resume} after {len(history)} epochs")
+        if ckpt.get("warm_start"):
+            # A fine-tune: its provenance, and the training space of the model it started from
+            # (crash penalty = the model's output maximum), not statistics of the data.
+            warm_start = ckpt["warm_start"]
+            transform = TargetTransform.of_model(args.target_transform, model)
+            penalty = transform.c_max.astype(np.float32)
+            c_tr = np.clip(D.targets(train, penalty), transform.c_min, transform.c_max) \
+                .astype(np.float32)
+            baseline = c_tr.mean(axis=0, dtype=np.float64)
 
     def to_z(c):
         z = (transform(c) - model.y_mean.double().numpy()) / model.y_std.double().numpy()
@@ -337,10 +432,14 @@ def main(argv=None) -> dict:
     n_params = sum(p.numel() for p in model.parameters())
     log(f"{train.samples} train / {val.samples} val samples, D={model.d_in}, {n_params} parameters,"
         f" {args.epochs} epochs of {math.ceil(train.samples / args.batch)} steps")
-    wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history) \
-        if args.epochs > 0 else (0.0, 0)
+    rank_loss, c_groups = None, None
+    if group_g:
+        c_groups = np.ascontiguousarray(c_tr[n_plain:], dtype=np.float32)
+        rank_loss = RankLoss(model, c_groups, group_g, args.cost_weights, args.rank_loss_weight)
+    wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain, rank_loss,
+                      c_groups) if args.epochs > 0 else (0.0, 0)
     prev = torch.load(args.resume, weights_only=False) if args.resume else {}
-    if warm_start:
+    if warm_start and not args.resume:  # a resumed checkpoint's totals include its start
         prev = {"wall_time_s": warm_start["previous_wall_time_s"],
                 "steps": warm_start["previous_steps"]}
     wall_total = prev.get("wall_time_s", 0.0) + wall
@@ -370,7 +469,9 @@ def main(argv=None) -> dict:
                        f"step to {args.lr_final} x lr over max(step fraction, training-time "
                        f"budget fraction)",
         "optimizer": "Adam (betas 0.9, 0.999, no weight decay)",
-        "loss": "MSE on standardised transformed targets",
+        "loss": "MSE on standardised transformed targets"
+                + (f" + {args.rank_loss_weight} x within-state centred log-J MSE on "
+                   f"{train.samples - n_plain} grouped rows (G = {group_g})" if group_g else ""),
         "target_transform": transform.describe(),
         "crash_penalty": dict(zip(D.MEASURE_NAMES, map(float, penalty))),
         "warm_start": warm_start,

@@ -170,12 +170,10 @@ impl Scenario {
     }
 
     pub fn params(&self) -> Result<VehicleParams, ScenarioError> {
-        let mut p = VehicleParams::preset(&self.vehicle.preset).ok_or_else(|| {
-            field_err(
-                "vehicle.preset",
-                format!("unknown preset `{}`", self.vehicle.preset),
-            )
-        })?;
+        let mut p = VehicleParams::from_airframe(&taco_core::airframe::preset_named(
+            &self.vehicle.preset,
+            "vehicle.preset",
+        )?);
         if let Some(tau) = self.vehicle.tau_m {
             p.tau_m_s = tau;
         }
