@@ -126,11 +126,15 @@ class TacoMLP(nn.Module):
             x = torch.where(self.x_log_mask, torch.log(torch.clamp(x, min=LOG_INPUT_FLOOR)), x)
         return self.net((x - self.x_mean) / self.x_std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.normalized(x) * self.y_std + self.y_mean
+    def physical(self, z: torch.Tensor) -> torch.Tensor:
+        """c in physical units from a standardised prediction z (inverse transform + clamp)."""
+        y = z * self.y_std + self.y_mean
         c_log = torch.exp(torch.minimum(y, self.y_cap)) - self.shift
         c = torch.where(self.log_mask, c_log, y)
         return torch.minimum(torch.maximum(c, self.c_min), self.c_max)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.physical(self.normalized(x))
 
 
 def model_from_state_dict(sd: dict) -> TacoMLP:

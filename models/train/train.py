@@ -122,30 +122,36 @@ def z_loss(model: TacoMLP, x: torch.Tensor, z: torch.Tensor, batch: int = 8192) 
     return total / z.numel()
 
 
+def group_rows(first: int, groups: np.ndarray, g: int) -> np.ndarray:
+    """The row indices of the whole groups `groups` of G = `g` rows each (the groups start at
+    row `first`), in group order."""
+    return (first + groups[:, None] * g + np.arange(g)).reshape(-1)
+
+
 class RankLoss:
-    """The within-state ranking loss on groups of G rows (module docstring): centred log J."""
+    """The within-state ranking loss on groups of G rows (module docstring): centred log J.
+    `c_groups` are the grouped rows' targets, in physical units."""
 
     def __init__(self, model: TacoMLP, c_groups: np.ndarray, g: int, w, weight: float):
         self.g, self.weight = g, weight
         self.w = torch.as_tensor(np.asarray(w, dtype=np.float32))
         j = c_groups.astype(np.float64) @ np.asarray(w, dtype=np.float64)
         self.eps = float(0.01 * np.median(j))
+        self.c = torch.from_numpy(np.ascontiguousarray(c_groups, dtype=np.float32))
         self.model = model
 
     def log_j_centred(self, c: torch.Tensor) -> torch.Tensor:
         lj = torch.log(c @ self.w + self.eps).view(-1, self.g)
         return lj - lj.mean(dim=1, keepdim=True)
 
-    def __call__(self, z_pred: torch.Tensor, c_true: torch.Tensor) -> torch.Tensor:
-        m = self.model
-        y = z_pred * m.y_std + m.y_mean
-        c = torch.where(m.log_mask, torch.exp(torch.minimum(y, m.y_cap)) - m.shift, y)
-        c = torch.minimum(torch.maximum(c, m.c_min), m.c_max)
-        return ((self.log_j_centred(c) - self.log_j_centred(c_true)) ** 2).mean()
+    def __call__(self, z_pred: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """The loss of the standardised predictions `z_pred` of the grouped rows `rows`
+        (indices into `c_groups`, whole groups in order)."""
+        c = self.model.physical(z_pred)
+        return ((self.log_j_centred(c) - self.log_j_centred(self.c[rows])) ** 2).mean()
 
 
-def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=None,
-        c_groups=None):
+def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=None):
     """Adam over `args.epochs` epochs with a warm-up + cosine LR schedule; appends one record
     per epoch to `history`.
 
@@ -155,9 +161,9 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=
     recorded). The per-epoch validation pass is not counted in the budget, so that runs of
     different sizes get the same training compute per sample.
 
-    With `rank_loss`, rows from `n_plain` on are groups of `rank_loss.g` (one state each, true
-    measures `c_groups`): each batch takes whole groups in proportion to their share of the
-    rows and adds the ranking loss on them.
+    With `rank_loss`, rows from `n_plain` on are groups of `rank_loss.g` (one state each, in
+    the order of the loss's `c_groups`): each batch takes whole groups in proportion to their
+    share of the rows and adds the ranking loss on them.
     """
     n = len(x_tr)
     g = rank_loss.g if rank_loss is not None else 1
@@ -165,7 +171,6 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=
     n_groups = (n - n_plain) // g
     per_batch_groups = round(args.batch * (n - n_plain) / n / g) if n_groups else 0
     per_batch_plain = args.batch - per_batch_groups * g
-    c_groups_t = torch.from_numpy(c_groups) if c_groups is not None else None
     steps_per_epoch = math.ceil(n / args.batch)
     total_steps = args.epochs * steps_per_epoch
     warmup = min(args.warmup_steps, max(1, total_steps // 20))  # short runs: 5 % warm-up
@@ -206,15 +211,14 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=
             idx = perm[k * per_batch_plain:(k + 1) * per_batch_plain]
             if gperm is not None:
                 grp = gperm[k * per_batch_groups:(k + 1) * per_batch_groups]
-                rows = (n_plain + grp[:, None] * g + torch.arange(g)).reshape(-1)
-                idx = torch.cat([idx, rows])
+                rows = torch.from_numpy(group_rows(0, grp.numpy(), g))
+                idx = torch.cat([idx, n_plain + rows])
             if len(idx) == 0:
                 break
             z_pred = model.normalized(x_tr[idx])
             loss = mse = ((z_pred - z_tr[idx]) ** 2).mean()
             if gperm is not None and len(grp):
-                nr = len(rows)
-                rl = rank_loss(z_pred[-nr:], c_groups_t[rows - n_plain])
+                rl = rank_loss(z_pred[-len(rows):], rows)
                 run_rank += rl.item() * len(idx)
                 loss = loss + rank_loss.weight * rl
             opt.zero_grad(set_to_none=True)
@@ -343,8 +347,7 @@ def main(argv=None) -> dict:
         if group_g:
             n_groups = (train.samples - n_plain) // group_g
             g_pick = rng.integers(0, n_groups, n_groups)
-            pick = np.concatenate([pick, (n_plain + g_pick[:, None] * group_g
-                                          + np.arange(group_g)).reshape(-1)])
+            pick = np.concatenate([pick, group_rows(n_plain, g_pick, group_g)])
         train = D.Dataset(path=train.path, manifest={**train.manifest, "bootstrap_seed": args.seed},
                           x=train.x[pick], measures=train.measures[pick],
                           crashed=train.crashed[pick], traj_kind=train.traj_kind[pick])
@@ -432,12 +435,10 @@ def main(argv=None) -> dict:
     n_params = sum(p.numel() for p in model.parameters())
     log(f"{train.samples} train / {val.samples} val samples, D={model.d_in}, {n_params} parameters,"
         f" {args.epochs} epochs of {math.ceil(train.samples / args.batch)} steps")
-    rank_loss, c_groups = None, None
-    if group_g:
-        c_groups = np.ascontiguousarray(c_tr[n_plain:], dtype=np.float32)
-        rank_loss = RankLoss(model, c_groups, group_g, args.cost_weights, args.rank_loss_weight)
-    wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain, rank_loss,
-                      c_groups) if args.epochs > 0 else (0.0, 0)
+    rank_loss = RankLoss(model, c_tr[n_plain:], group_g, args.cost_weights,
+                         args.rank_loss_weight) if group_g else None
+    wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain, rank_loss) \
+        if args.epochs > 0 else (0.0, 0)
     prev = torch.load(args.resume, weights_only=False) if args.resume else {}
     if warm_start and not args.resume:  # a resumed checkpoint's totals include its start
         prev = {"wall_time_s": warm_start["previous_wall_time_s"],

@@ -71,6 +71,12 @@ impl VehicleParams {
         airframe::preset(name).map(|a| Self::from_airframe(&a))
     }
 
+    /// [`Self::preset`], or an error naming `field` that lists the known presets
+    /// ([`taco_core::airframe::preset_named`]).
+    pub fn preset_named(name: &str, field: &str) -> Result<Self, FieldError> {
+        airframe::preset_named(name, field).map(|a| Self::from_airframe(&a))
+    }
+
     /// The X quadrotor of an airframe (the layout of [`taco_core::airframe`]: rotors on the
     /// diagonals, yaw directions +1, −1, +1, −1), aerodynamics on, no blade flapping, rotor
     /// speeds from 0.

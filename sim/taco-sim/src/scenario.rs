@@ -170,10 +170,7 @@ impl Scenario {
     }
 
     pub fn params(&self) -> Result<VehicleParams, ScenarioError> {
-        let mut p = VehicleParams::from_airframe(&taco_core::airframe::preset_named(
-            &self.vehicle.preset,
-            "vehicle.preset",
-        )?);
+        let mut p = VehicleParams::preset_named(&self.vehicle.preset, "vehicle.preset")?;
         if let Some(tau) = self.vehicle.tau_m {
             p.tau_m_s = tau;
         }

@@ -78,8 +78,7 @@ impl DatagenArgs {
             cfg.closed_loop_fraction = f;
         }
         if let Some(name) = &self.preset {
-            cfg.vehicle =
-                VehicleParams::from_airframe(&taco_core::airframe::preset_named(name, "--preset")?);
+            cfg.vehicle = VehicleParams::preset_named(name, "--preset")?;
         }
         match self.airframes.as_deref() {
             None => {}

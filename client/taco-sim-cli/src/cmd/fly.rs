@@ -121,8 +121,7 @@ fn fly_one(a: FlyArgs) -> Result<()> {
         ..
     } = a;
     let gains = gains.unwrap_or(Gains::NOMINAL);
-    let params =
-        VehicleParams::preset(&preset).with_context(|| format!("unknown --preset `{preset}`"))?;
+    let params = VehicleParams::preset_named(&preset, "--preset")?;
     let poly = read_csv(&trajectory, offset_m, time_scale)?;
     let pieces = poly.num_segments();
     let traj = Arc::new(AnyTrajectory::Piecewise(poly));
@@ -197,8 +196,7 @@ fn fly_many(a: FlyArgs) -> Result<()> {
         check_target(url, a.allow_remote)?;
     }
     let gains = a.gains.unwrap_or(Gains::NOMINAL);
-    let params = VehicleParams::preset(&a.preset)
-        .with_context(|| format!("unknown --preset `{}`", a.preset))?;
+    let params = VehicleParams::preset_named(&a.preset, "--preset")?;
     let (trajectories, what) = match a.random_trajectories {
         Some(seed) => {
             let cfg = DatagenConfig {
