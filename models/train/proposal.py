@@ -71,6 +71,12 @@ def parse_args(argv=None):
     p.add_argument("--predictor", required=True, help="metadata JSON of F̂ (full.json)")
     p.add_argument("--states", required=True, help="datagen folder whose states are used")
     p.add_argument("--states-limit", type=int, default=300_000)
+    p.add_argument("--extra-states", nargs="*", default=[],
+                   help="more datagen/taco-dagger folders whose states join the training set "
+                        "only (validation stays the tail of --states); a dataset with "
+                        "gains_per_state G > 1 gives each state once (its group's first row)")
+    p.add_argument("--extra-limit", type=int, default=0,
+                   help="states taken from each --extra-states folder (0: all)")
     p.add_argument("--val-states", type=int, default=20_000,
                    help="the last states, held out for validation")
     p.add_argument("--heads", type=int, default=4, help="K proposals per query")
@@ -148,6 +154,21 @@ def cost(model, g: torch.Tensor, ctx: torch.Tensor, w: torch.Tensor) -> torch.Te
 def flops_per_row(d_in: int, hidden, n_out: int) -> int:
     dims = [d_in, *hidden, n_out]
     return sum(2 * a * b for a, b in zip(dims, dims[1:]))
+
+
+def load_states(folder: str, limit: int) -> np.ndarray:
+    """[o | τ̄] of a dataset's states, float32 [n, 73]: one row per state (every G-th row of a
+    dataset with gains_per_state G), the first `limit` states (0: all)."""
+    with open(os.path.join(folder, "manifest.json")) as f:
+        g = int(json.load(f).get("config", {}).get("gains_per_state", 1))
+    obs = np.load(os.path.join(folder, "obs.npy"), mmap_mode="r")[::g]
+    la = np.load(os.path.join(folder, "lookahead.npy"), mmap_mode="r")[::g]
+    n = len(obs) if limit <= 0 else min(limit, len(obs))
+    ctx = np.concatenate([np.asarray(obs[:n]), np.asarray(la[:n]).reshape(n, -1)], 1)
+    ctx = np.ascontiguousarray(ctx, dtype=np.float32)
+    if not np.isfinite(ctx).all():
+        raise SystemExit(f"{folder}: states with non-finite values")
+    return ctx
 
 
 def sha256(path: str) -> str:
@@ -309,15 +330,16 @@ def main(argv=None) -> dict:
     if ctx_layout != D.OBS_NAMES + D.TAU_NAMES:
         raise SystemExit(f"{args.predictor}: not a Full model (its context is {ctx_layout[:3]}…)")
 
-    obs = np.load(os.path.join(args.states, "obs.npy"), mmap_mode="r")
-    n = min(args.states_limit, len(obs))
-    la = np.load(os.path.join(args.states, "lookahead.npy"), mmap_mode="r")[:n]
-    ctx = np.concatenate([np.asarray(obs[:n]), np.asarray(la).reshape(n, -1)], 1)
-    ctx = np.ascontiguousarray(ctx, dtype=np.float32)
-    if not np.isfinite(ctx).all():
-        raise SystemExit(f"{args.states}: states with non-finite values")
+    ctx = load_states(args.states, args.states_limit)
+    n = len(ctx)
     n_val = args.val_states
-    c_tr, c_va = torch.from_numpy(ctx[:-n_val]), torch.from_numpy(ctx[-n_val:])
+    extra_ctx = [load_states(d, args.extra_limit) for d in args.extra_states]
+    c_tr = torch.from_numpy(np.concatenate([ctx[:-n_val], *extra_ctx]))
+    c_va = torch.from_numpy(ctx[-n_val:])
+    if extra_ctx:
+        log(f"{len(c_tr)} training states ({n - n_val} from {args.states}, "
+            + ", ".join(f"{len(e)} from {d}" for e, d in zip(extra_ctx, args.extra_states))
+            + f"), {n_val} validation states")
     w_tr = torch.from_numpy(sample_weights(w0, len(c_tr), rng))
     w_va = torch.as_tensor(w0).expand(n_val, 8)
     in_all = torch.cat([c_tr, w_tr], 1)
@@ -404,7 +426,10 @@ def main(argv=None) -> dict:
     extra = {
         "states": {"path_hint": args.states, "samples_used": n, "validation": n_val,
                    "seed": ds.get("config", {}).get("seed"),
-                   "closed_loop_fraction": ds.get("config", {}).get("closed_loop_fraction")},
+                   "closed_loop_fraction": ds.get("config", {}).get("closed_loop_fraction"),
+                   **({"extra": [{"path_hint": d, "states": len(e)}
+                                 for d, e in zip(args.extra_states, extra_ctx)]}
+                      if extra_ctx else {})},
         "training": {
             "loss": f"relaxed winner-takes-all over the heads of "
                     f"{'log ' if args.loss == 'log_j' else ''}J, J = wᵀF̂(π(o, τ̄, w), o, τ̄): "

@@ -63,10 +63,10 @@ struct Args {
     #[arg(long)]
     uniform_samples: Option<usize>,
     /// Default N_r: Gaussian perturbations of the best candidate per iteration (full 256,
-    /// cascade 64, proposal 48).
+    /// cascade 64, proposal 24).
     #[arg(long)]
     perturbations: Option<usize>,
-    /// Default refinement iterations (full 2, cascade 1, proposal 1).
+    /// Default refinement iterations (full 2, cascade 1, proposal 2).
     #[arg(long)]
     iterations: Option<usize>,
     /// Default perturbation std, as a fraction of each gain's bound width, (0, 1] (full and
@@ -528,4 +528,44 @@ fn shutdown_signal() -> Result<impl std::future::Future<Output = ()> + Send + 's
             _ = term.recv() => tracing::info!("SIGTERM"),
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+    use taco_core::{SearchBudget, SearchMode};
+
+    /// The help of a budget flag, one line.
+    fn help(flag: &str) -> String {
+        let cmd = Args::command();
+        let arg = cmd
+            .get_arguments()
+            .find(|a| a.get_long() == Some(flag))
+            .unwrap_or_else(|| panic!("no --{flag}"));
+        arg.get_help().map(|h| h.to_string()).unwrap_or_default()
+    }
+
+    /// Regression: the help once said the proposal default was 48 × 1 while the budget was
+    /// 24 × 2. Every mode's default in the help must be the constant the server uses.
+    #[test]
+    fn budget_flag_help_states_every_mode_default() {
+        for mode in SearchMode::ALL {
+            let b: SearchBudget = mode.default_budget();
+            let std = format!("{}", b.perturbation_std);
+            for (flag, value) in [
+                ("uniform-samples", b.uniform_samples.to_string()),
+                ("perturbations", b.perturbations.to_string()),
+                ("iterations", b.iterations.to_string()),
+            ] {
+                let h = help(flag);
+                let want = format!("{} {value}", mode.name());
+                assert!(h.contains(&want), "--{flag}: {h:?} lacks {want:?}");
+            }
+            assert!(
+                help("perturbation-std").contains(&std),
+                "--perturbation-std lacks {std}"
+            );
+        }
+    }
 }
