@@ -48,7 +48,7 @@ use taco_sim::traj::{
 };
 
 use crate::error::{EvalError, UnderField, UnknownName, check_latency_ms};
-use crate::fly::{FlySpec, VehicleReport, fly, fly_with};
+use crate::fly::{FlyOutcome, FlySpec, VehicleReport, fly, fly_with};
 pub use crate::methods::{Flies, METHODS, Method, MethodSpec};
 use crate::oracle::{self, OracleConfig};
 use taco_gain_loop::gain_loop::{GainLoop, Pacing};
@@ -346,6 +346,10 @@ pub struct EvalConfig {
     /// The vehicles' airframe (issue 16); `None` is the Crazyflie 2.0. The oracles search on
     /// it, and the TACO methods send it with every request.
     pub airframe: Option<taco_core::Airframe>,
+    /// TACO methods: write one SVG per flight here (path, position error and the gains over
+    /// time, [`crate::plot::flight_svg`]) and its gain schedule as CSV; `None`: none.
+    #[serde(skip)]
+    pub plot_dir: Option<std::path::PathBuf>,
 }
 
 impl EvalConfig {
@@ -607,7 +611,19 @@ impl Table2Run<'_> {
                     )
                     .map_err(EvalError::gain_loop)?
                     .with_modelled_latency(self.latency);
-                    out.extend(fly(&spec, Some(&mut gl)).vehicles);
+                    let spec = FlySpec {
+                        record_traces: cfg.plot_dir.is_some(),
+                        ..spec
+                    };
+                    let mut flown = fly(&spec, Some(&mut gl));
+                    if let Some(dir) = &cfg.plot_dir {
+                        let stem = format!("{}-{}-{i:02}", method.name(), set.name());
+                        write_flight_plot(dir, &stem, &flown)?;
+                        for v in &mut flown.vehicles {
+                            v.trace = Vec::new();
+                        }
+                    }
+                    out.extend(flown.vehicles);
                     self.progress.inc(1);
                 }
                 out
@@ -663,6 +679,36 @@ impl Table2Run<'_> {
 
 /// Runs the table: every method of `cfg.methods` in order, each on every set in order.
 /// `servers` maps each server-backed method to its URL.
+/// `stem`.svg (the flight with its gains, [`crate::plot::flight_svg`]) and `stem`.gains.csv (every
+/// gain change: t_s, source, the 8 gains) of one TACO flight in `dir`.
+fn write_flight_plot(
+    dir: &std::path::Path,
+    stem: &str,
+    flown: &FlyOutcome,
+) -> Result<(), EvalError> {
+    let io = |e: std::io::Error| EvalError::Plot(format!("{}: {e}", dir.display()));
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let v = &flown.vehicles[0];
+    let title = format!(
+        "{stem}: mean error {:.3} m{}",
+        v.mean_err_m,
+        if v.crashed { ", crashed" } else { "" }
+    );
+    crate::plot::flight_svg(
+        &dir.join(format!("{stem}.svg")),
+        &title,
+        v,
+        &Gains::NOMINAL,
+        &flown.gain_changes,
+    )?;
+    let mut csv = format!("t_s,source,{}\n", taco_core::GAIN_NAMES.join(","));
+    for c in &flown.gain_changes {
+        let g: Vec<String> = c.gains.iter().map(|g| format!("{g}")).collect();
+        csv += &format!("{},{:?},{}\n", c.t_s, c.source, g.join(","));
+    }
+    std::fs::write(dir.join(format!("{stem}.gains.csv")), csv).map_err(io)
+}
+
 pub fn run_table2(
     cfg: &EvalConfig,
     servers: &BTreeMap<Method, String>,
@@ -959,6 +1005,7 @@ mod tests {
             oracle_adaptive: OracleConfig::adaptive_default(2),
             envelope: None,
             airframe: None,
+            plot_dir: None,
         }
     }
 

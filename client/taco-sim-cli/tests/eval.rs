@@ -279,3 +279,61 @@ fn speeds_tables_run() {
     assert!(out.join("table1.md").exists() && out.join("table3.md").exists());
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `--plot-dir` writes one SVG and one gain schedule per TACO flight, and recording them does
+/// not change the flights (the same results as without it).
+#[test]
+fn plot_dir_writes_every_tuner_flight_and_changes_nothing() {
+    let dir = std::env::temp_dir().join(format!("taco-eval-plot-{}", std::process::id()));
+    let run = |out: &Path, plots: Option<&Path>| -> serde_json::Value {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_taco-sim"));
+        cmd.current_dir(workspace_root())
+            .env("TACO_SERVER_BIN", server_bin())
+            .args(["eval", "table2", "--trajectories", "2", "--seed", "3"])
+            .args(["--sets", "zigzag", "--methods", "nominal,full"])
+            .args(["--latency-ms", "100", "--out", out.to_str().unwrap()]);
+        if let Some(p) = plots {
+            cmd.args(["--plot-dir", p.to_str().unwrap()]);
+        }
+        let o = cmd.output().unwrap();
+        assert!(
+            o.status.success(),
+            "{}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+    };
+    let plots = dir.join("plots");
+    let with = run(&dir.join("a"), Some(&plots));
+    let without = run(&dir.join("b"), None);
+    let flights = |v: &serde_json::Value| v["cells"][1]["flights"].clone();
+    assert_eq!(
+        flights(&with),
+        flights(&without),
+        "plotting changed a flight"
+    );
+    for i in 0..2 {
+        let svg = std::fs::read_to_string(plots.join(format!("full-zigzag-{i:02}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("gains"), "{i}");
+        let csv =
+            std::fs::read_to_string(plots.join(format!("full-zigzag-{i:02}.gains.csv"))).unwrap();
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next().unwrap(),
+            format!("t_s,source,{}", taco_core::GAIN_NAMES.join(","))
+        );
+        let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+        // One applied answer per 0.5 s of a 6–10 s flight (fewer if it crashed).
+        assert!(rows.len() >= 2, "{csv}");
+        for r in &rows {
+            assert_eq!(r.len(), 2 + 8, "{r:?}");
+            assert!(r[2..].iter().all(|g| g.parse::<f64>().unwrap().is_finite()));
+        }
+    }
+    assert!(
+        !plots.join("nominal-zigzag-00.svg").exists(),
+        "only TACO flights are plotted"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -71,6 +71,10 @@ pub struct Table2Args {
     /// server started on full_airframe.json (or the one given).
     #[arg(long)]
     airframe: Option<String>,
+    /// TACO methods: write one SVG per flight (path, position error and gains over time) and
+    /// its gain schedule (`<method>-<set>-<i>.gains.csv`) into this folder (created).
+    #[arg(long)]
+    plot_dir: Option<PathBuf>,
 }
 
 /// What every experiment flying TACO shares: the models of the servers it starts, when replies
@@ -216,6 +220,7 @@ fn table2(a: Table2Args) -> Result<()> {
         envelope_pos_m,
         envelope_vel_m_s,
         airframe,
+        plot_dir,
     } = a;
     let cfg = EvalConfig {
         sets,
@@ -243,6 +248,7 @@ fn table2(a: Table2Args) -> Result<()> {
             .transpose()
             .map_err(|e| anyhow::anyhow!("--airframe: {}", e.msg))?
             .filter(|a| *a != taco_core::airframe::DEFAULT),
+        plot_dir,
     };
     cfg.validate()?;
     let servers = serve_methods(
