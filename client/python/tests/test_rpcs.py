@@ -29,7 +29,7 @@ from taco_client import (
 )
 
 SMALL_BUDGET = search_budget(
-    uniform_samples=64, perturbations=32, iterations=2, perturbation_std=0.05
+    uniform_samples=64, perturbations=32, iterations=2, perturbation_std=0.05, mode="full"
 )
 CUSTOM_WEIGHTS = [2.0, 0.0, 0.5, 0.0, 0.0, 0.1, 0.0, 3.0]
 
@@ -98,7 +98,10 @@ def test_model_info(info):
     assert info.lookahead_points == LOOKAHEAD_POINTS
     assert close(info.lookahead_dt_s, 0.05, 1e-12)
     b = info.default_budget
-    assert b.uniform_samples > 0 and b.perturbations > 0 and b.iterations > 0
+    # The shipped model ships a gain proposal, so the server's default (--mode auto) is the
+    # proposal search: no uniform samples, N_r perturbations per refinement round.
+    assert b.mode == pb.SEARCH_MODE_PROPOSAL
+    assert b.uniform_samples == 0 and b.perturbations > 0 and b.iterations > 0
     assert 0 < b.perturbation_std <= 1
     assert info.max_vehicles_per_request >= 3
 

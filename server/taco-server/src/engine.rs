@@ -27,8 +27,10 @@ use crate::predictor::{GradModel, ModelPredictor, ModelProposer};
 pub struct EngineConfig {
     pub limits: Limits,
     /// The server's default budget: the fields set here on top of the default mode's
-    /// [`SearchMode::default_budget`]; the default mode is `mode` when set, else Full (the
-    /// cascade does not yet match its quality on Table II; docs/results.md, issue 14).
+    /// [`SearchMode::default_budget`]; the default mode is `mode` when set, else Proposal for
+    /// a model that ships a gain proposal and Full for one that does not (the proposal search
+    /// matches the full search's closed-loop quality at 43× fewer FLOPs on 2 750 validation
+    /// flights; docs/results.md, issue 14).
     pub default_budget: BudgetRequest,
 }
 
@@ -369,7 +371,11 @@ impl Engine {
                 kind.len()
             )));
         }
-        let mode = config.default_budget.mode.unwrap_or(SearchMode::Full);
+        let mode = config.default_budget.mode.unwrap_or(if proposer.is_some() {
+            SearchMode::Proposal
+        } else {
+            SearchMode::Full
+        });
         let default_budget = config.default_budget.resolve(&mode.default_budget());
         let config_error = |FieldError { field, msg }| {
             if field == "budget" {
@@ -1117,8 +1123,9 @@ mod tests {
 
     #[test]
     fn a_model_with_a_screen_serves_both_modes() {
+        // No `mode`: the model ships a proposal, so its default is the proposal search.
         let e = engine("tiny_cascade.json", EngineConfig::default());
-        assert_eq!(e.info().default_budget, SearchBudget::default());
+        assert_eq!(e.info().default_budget, SearchBudget::PROPOSAL);
         let mut e = engine_with(
             "tiny_cascade.json",
             BudgetRequest {
@@ -1289,6 +1296,7 @@ mod tests {
     #[test]
     fn a_model_with_an_ensemble_serves_the_pessimistic_rule() {
         let pessimistic = BudgetRequest {
+            mode: Some(SearchMode::Full),
             selection: Some(Selection::Pessimistic),
             ..BudgetRequest::default()
         };

@@ -51,12 +51,14 @@ struct Args {
     /// ONNX Runtime intra-op threads; 0 = one per available CPU.
     #[arg(long, env = "TACO_THREADS", default_value_t = 0)]
     threads: usize,
-    /// Default search mode: `full` (every candidate on the model, the paper's search),
+    /// Default search mode: `auto` (each hosted model's: `proposal` where it ships a gain
+    /// proposal, else `full`), `full` (every candidate on the model, the paper's search),
     /// `cascade` (screened on the model's distilled screening model `screen_model`, the best
     /// re-evaluated on the model; about 39× fewer FLOPs per decision) or `proposal` (the
     /// model's learned gain proposal `proposal_model`, refined by a local search on the model;
-    /// about 24× fewer FLOPs per decision).
-    #[arg(long, env = "TACO_SEARCH_MODE", default_value = "full", value_parser = parse_mode)]
+    /// about 43× fewer FLOPs per decision; equal closed-loop quality on 2 750 validation
+    /// flights, docs/results.md).
+    #[arg(long, env = "TACO_SEARCH_MODE", default_value = "auto", value_parser = parse_mode)]
     mode: ModeArg,
     /// Default N: uniform samples per round (requests' zero budget fields take the defaults;
     /// unset: the default mode's, full 256, cascade 96, proposal 0).
@@ -66,7 +68,7 @@ struct Args {
     /// cascade 64, proposal 24).
     #[arg(long)]
     perturbations: Option<usize>,
-    /// Default refinement iterations (full 2, cascade 1, proposal 2).
+    /// Default refinement iterations (full 2, cascade 1, proposal 1).
     #[arg(long)]
     iterations: Option<usize>,
     /// Default perturbation std, as a fraction of each gain's bound width, (0, 1] (full and
@@ -165,9 +167,12 @@ enum Command {
 struct ModeArg(Option<SearchMode>);
 
 fn parse_mode(s: &str) -> Result<ModeArg, String> {
+    if s == "auto" {
+        return Ok(ModeArg(None));
+    }
     SearchMode::from_name(s)
         .map(|m| ModeArg(Some(m)))
-        .ok_or_else(|| format!("`{s}`: expected one of {}", SearchMode::names()))
+        .ok_or_else(|| format!("`{s}`: expected auto or one of {}", SearchMode::names()))
 }
 
 fn parse_selection(s: &str) -> Result<Selection, String> {

@@ -36,7 +36,8 @@ impl std::fmt::Debug for TlsPem {
 /// Settings of the transport around the engine.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ServeConfig {
-    /// Requests queued or running at once (more: RESOURCE_EXHAUSTED).
+    /// Requests queued or running at once (more: RESOURCE_EXHAUSTED). 256: 1 000 vehicles at
+    /// 2 Hz on the 30-row proposal search are answered in time (64 shed 1.4 %; docs/results.md).
     pub max_pending: usize,
     /// After the shutdown signal, how long in-flight requests may take before the server
     /// stops anyway.
@@ -53,7 +54,7 @@ pub struct ServeConfig {
 impl Default for ServeConfig {
     fn default() -> Self {
         Self {
-            max_pending: 64,
+            max_pending: 256,
             shutdown_grace: Duration::from_secs(10),
             max_batch_time: Duration::from_millis(20),
             tls: None,

@@ -99,7 +99,7 @@ fn cascade_without_a_screening_model_fails_clearly() {
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("expected one of full, cascade, proposal"),
+        err.contains("expected auto or one of full, cascade, proposal"),
         "{err}"
     );
 }

@@ -208,9 +208,10 @@ async fn notraj_model() {
     assert_eq!(p.measures.len(), 1);
 }
 
-/// A model with a screening model: GetModelInfo describes both modes, the default stays Full
-/// unless `--mode cascade`, old requests (no mode, no current gains) are answered, and the
-/// timing reports the rows of both models.
+/// A model with a screening model (and a proposal): GetModelInfo describes every mode, the
+/// default is the proposal search (`--mode auto`: the model ships a proposal) unless `--mode
+/// cascade`, old requests (no mode, no current gains) are answered, and the timing reports the
+/// rows of both models.
 #[tokio::test]
 async fn cascade_mode_over_the_wire() {
     {
@@ -223,7 +224,7 @@ async fn cascade_mode_over_the_wire() {
             .into_inner();
         assert_eq!(
             info.default_budget.unwrap().mode,
-            pb::SearchMode::Full as i32
+            pb::SearchMode::Proposal as i32
         );
         assert_eq!(info.search_modes.len(), 3);
     }
@@ -296,7 +297,7 @@ async fn cascade_mode_over_the_wire() {
         .into_inner();
     let t = full.timing.unwrap();
     assert_eq!((t.screen_rows_evaluated, t.rows_evaluated), (0, 1280));
-    // The proposal mode: 2 heads + current + nominal, then 2 rounds of 24 perturbations.
+    // The proposal mode: 2 heads + current + nominal, then 1 round of 24 perturbations.
     let proposal = c
         .optimize_gains(pb::OptimizeGainsRequest {
             vehicles: vec![warm.clone(), query("cold", 0.3)],
@@ -316,9 +317,9 @@ async fn cascade_mode_over_the_wire() {
             t.rows_evaluated,
             t.proposal_rows_evaluated
         ),
-        (0, (2 + 2 + 48) + (2 + 1 + 48), 2)
+        (0, (2 + 2 + 24) + (2 + 1 + 24), 2)
     );
-    assert_eq!(t.forward_passes, 3);
+    assert_eq!(t.forward_passes, 2, "round 0 and one refinement round on F̂");
 
     // Bad inputs name their fields.
     let refused = |r: Result<tonic::Response<pb::OptimizeGainsResponse>, tonic::Status>| {

@@ -219,14 +219,13 @@ impl SearchBudget {
         selection: Selection::Argmin,
     };
 
-    /// The proposal search's default budget (issue 14; chosen on validation states, see
-    /// server/taco-server/README.md "Search modes"): two rounds of 24 perturbations
-    /// (σ = 10 %) of the best so far, starting from the proposals and anchors; no uniform
-    /// samples.
+    /// The proposal search's default budget (issue 14; chosen on validation flights, see
+    /// docs/results.md "a validation-seed protocol"): one round of 24 perturbations (σ = 10 %)
+    /// of the best of the proposals and anchors; no uniform samples (30 rows on F̂).
     pub const PROPOSAL: SearchBudget = SearchBudget {
         uniform_samples: 0,
         perturbations: 24,
-        iterations: 2,
+        iterations: 1,
         perturbation_std: 0.1,
         mode: SearchMode::Proposal,
         confirm: 0,
@@ -486,8 +485,8 @@ mod tests {
         // (and only there), and it confirms nothing.
         let p = SearchBudget::PROPOSAL;
         assert!(p.validate().is_ok());
-        assert_eq!(p.rows_per_vehicle(false, 4), (0, 4 + 1 + 2 * 24));
-        assert_eq!(p.rows_per_vehicle(true, 4), (0, 4 + 2 + 2 * 24));
+        assert_eq!(p.rows_per_vehicle(false, 4), (0, 4 + 1 + 24));
+        assert_eq!(p.rows_per_vehicle(true, 4), (0, 4 + 2 + 24));
         let e = SearchBudget { confirm: 1, ..p }.validate().unwrap_err();
         assert_eq!(e.field, "confirm");
         let e = SearchBudget {
