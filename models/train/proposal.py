@@ -156,15 +156,22 @@ def flops_per_row(d_in: int, hidden, n_out: int) -> int:
     return sum(2 * a * b for a, b in zip(dims, dims[1:]))
 
 
-def load_states(folder: str, limit: int) -> np.ndarray:
-    """[o | τ̄] of a dataset's states, float32 [n, 73]: one row per state (every G-th row of a
+def load_states(folder: str, limit: int, variant: str = "full") -> np.ndarray:
+    """The predictor's context after the gains ([o | τ̄], and the airframe for
+    "full_airframe") of a dataset's states, float32: one row per state (every G-th row of a
     dataset with gains_per_state G), the first `limit` states (0: all)."""
     with open(os.path.join(folder, "manifest.json")) as f:
         g = int(json.load(f).get("config", {}).get("gains_per_state", 1))
-    obs = np.load(os.path.join(folder, "obs.npy"), mmap_mode="r")[::g]
-    la = np.load(os.path.join(folder, "lookahead.npy"), mmap_mode="r")[::g]
-    n = len(obs) if limit <= 0 else min(limit, len(obs))
-    ctx = np.concatenate([np.asarray(obs[:n]), np.asarray(la[:n]).reshape(n, -1)], 1)
+    if variant == "full":
+        obs = np.load(os.path.join(folder, "obs.npy"), mmap_mode="r")[::g]
+        la = np.load(os.path.join(folder, "lookahead.npy"), mmap_mode="r")[::g]
+        n = len(obs) if limit <= 0 else min(limit, len(obs))
+        ctx = np.concatenate([np.asarray(obs[:n]), np.asarray(la[:n]).reshape(n, -1)], 1)
+    else:
+        ds = D.load_dataset(folder, variant, verify_sha256=False,
+                            limit=None if limit <= 0 else limit * g)
+        ctx = ds.x[::g, len(D.GAIN_NAMES):]
+        ctx = ctx if limit <= 0 else ctx[:limit]
     ctx = np.ascontiguousarray(ctx, dtype=np.float32)
     if not np.isfinite(ctx).all():
         raise SystemExit(f"{folder}: states with non-finite values")
@@ -327,13 +334,16 @@ def main(argv=None) -> dict:
     lo, hi = torch.from_numpy(bounds[:, 0].copy()), torch.from_numpy(bounds[:, 1].copy())
     w0 = np.asarray(pmeta["default_cost_weights"], dtype=np.float32)
     ctx_layout = pmeta["input_layout"][8:]
-    if ctx_layout != D.OBS_NAMES + D.TAU_NAMES:
-        raise SystemExit(f"{args.predictor}: not a Full model (its context is {ctx_layout[:3]}…)")
+    variant = next((v for v in ("full", "full_airframe")
+                    if D.INPUT_LAYOUTS[v][len(D.GAIN_NAMES):] == ctx_layout), None)
+    if variant is None:
+        raise SystemExit(f"{args.predictor}: not a Full or FullAirframe model (its context is "
+                         f"{ctx_layout[:3]}…)")
 
-    ctx = load_states(args.states, args.states_limit)
+    ctx = load_states(args.states, args.states_limit, variant)
     n = len(ctx)
     n_val = args.val_states
-    extra_ctx = [load_states(d, args.extra_limit) for d in args.extra_states]
+    extra_ctx = [load_states(d, args.extra_limit, variant) for d in args.extra_states]
     c_tr = torch.from_numpy(np.concatenate([ctx[:-n_val], *extra_ctx]))
     c_va = torch.from_numpy(ctx[-n_val:])
     if extra_ctx:
