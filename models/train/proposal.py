@@ -162,7 +162,7 @@ def load_states(folder: str, limit: int, variant: str = "full") -> np.ndarray:
     dataset with gains_per_state G), the first `limit` states (0: all)."""
     with open(os.path.join(folder, "manifest.json")) as f:
         g = int(json.load(f).get("config", {}).get("gains_per_state", 1))
-    if variant == "full":
+    if variant == "full":  # memory-mapped: the 8 M-row sets never build their whole input matrix
         obs = np.load(os.path.join(folder, "obs.npy"), mmap_mode="r")[::g]
         la = np.load(os.path.join(folder, "lookahead.npy"), mmap_mode="r")[::g]
         n = len(obs) if limit <= 0 else min(limit, len(obs))

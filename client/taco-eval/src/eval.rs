@@ -677,8 +677,6 @@ impl Table2Run<'_> {
     }
 }
 
-/// Runs the table: every method of `cfg.methods` in order, each on every set in order.
-/// `servers` maps each server-backed method to its URL.
 /// `stem`.svg (the flight with its gains, [`crate::plot::flight_svg`]) and `stem`.gains.csv (every
 /// gain change: t_s, source, the 8 gains) of one TACO flight in `dir`.
 fn write_flight_plot(
@@ -709,6 +707,8 @@ fn write_flight_plot(
     std::fs::write(dir.join(format!("{stem}.gains.csv")), csv).map_err(io)
 }
 
+/// Runs the table: every method of `cfg.methods` in order, each on every set in order.
+/// `servers` maps each server-backed method to its URL.
 pub fn run_table2(
     cfg: &EvalConfig,
     servers: &BTreeMap<Method, String>,
