@@ -34,6 +34,7 @@ MEASURE_NAMES = [
 ]
 MEASURE_UNITS = ["m", "m", "m", "m/s", "rad/s", "N", "N*m", "m"]
 LOOKAHEAD_POINTS = 21
+HORIZON_STEPS = 100  # the predictor's horizon H, control steps of 0.01 s (taco_core::layout)
 TAU_NAMES = [f"tau{k}_{a}" for k in range(LOOKAHEAD_POINTS) for a in "xyz"]  # k-major
 
 # taco_core::AIRFRAME_NAMES: an X quadrotor's parameters (issue #16), the unit is the suffix.
@@ -133,8 +134,9 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
-def read_manifest(path: str) -> dict:
-    """Reads and validates `path/manifest.json` (format and feature layout)."""
+def read_manifest(path: str, horizon_steps: int = HORIZON_STEPS) -> dict:
+    """Reads and validates `path/manifest.json` (format, feature layout, and the horizon:
+    `horizon_steps` control steps, the predictor's 100 unless a guard is trained on longer)."""
     mpath = os.path.join(path, "manifest.json")
     if not os.path.isfile(mpath):
         raise DatasetError(f"{path}: no manifest.json (not a taco-sim datagen folder?)")
@@ -156,7 +158,8 @@ def read_manifest(path: str) -> dict:
         raise DatasetError(f"{mpath}: quaternion_order {layout.get('quaternion_order')!r}, "
                            "expected x, y, z, w")
     config = manifest.get("config", {})
-    for key, expected in [("horizon_steps", 100), ("dt_s", 0.01), ("lookahead_dt_s", 0.05)]:
+    for key, expected in [("horizon_steps", horizon_steps), ("dt_s", 0.01),
+                          ("lookahead_dt_s", 0.05)]:
         if config.get(key) != expected:
             raise DatasetError(f"{mpath}: config.{key} is {config.get(key)!r}, expected {expected}")
     bounds = config.get("gain_bounds")
@@ -166,7 +169,7 @@ def read_manifest(path: str) -> dict:
 
 
 def load_dataset(path: str, variant: str, verify_sha256: bool = True,
-                 limit: int | None = None) -> Dataset:
+                 limit: int | None = None, horizon_steps: int = HORIZON_STEPS) -> Dataset:
     """Loads a dataset folder and builds the input matrix of `variant` ("full" or "notraj").
 
     `limit` keeps only the first `limit` samples (nested subsets for learning curves; samples
@@ -174,7 +177,7 @@ def load_dataset(path: str, variant: str, verify_sha256: bool = True,
     """
     if variant not in INPUT_LAYOUTS:
         raise ValueError(f"unknown model variant {variant!r}; expected one of {list(INPUT_LAYOUTS)}")
-    manifest = read_manifest(path)
+    manifest = read_manifest(path, horizon_steps)
     n = manifest.get("samples")
     files = manifest.get("files", {})
     arrays = {}

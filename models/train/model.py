@@ -139,7 +139,8 @@ class TacoMLP(nn.Module):
 
 def model_from_state_dict(sd: dict) -> TacoMLP:
     """A model with the shapes, normalisation and weights of a saved state dict."""
-    hidden = [sd[f"net.{2 * i}.weight"].shape[0] for i in range(len(HIDDEN))]
+    linear = sorted(int(k.split(".")[1]) for k in sd if k.startswith("net.") and k.endswith(".weight"))
+    hidden = [sd[f"net.{i}.weight"].shape[0] for i in linear[:-1]]
     n = lambda k: sd[k].numpy()  # noqa: E731
     m = TacoMLP(n("x_mean"), n("x_std"), n("y_mean"), n("y_std"), n("log_mask"), n("shift"),
                 n("y_cap"), n("c_min"), n("c_max"), hidden=hidden, n_out=sd["y_mean"].shape[0],
@@ -215,11 +216,12 @@ def restandardise_outputs(model: TacoMLP, y_train: np.ndarray) -> None:
 
 
 def build_model(x_train: np.ndarray, c_train: np.ndarray, transform: TargetTransform,
-                x_log_mask=None) -> TacoMLP:
+                x_log_mask=None, hidden=HIDDEN) -> TacoMLP:
     """A fresh model whose normalisation statistics come from the training set."""
     x_mean, x_std = input_stats(x_train, x_log_mask)
     y = transform(c_train)
     y_mean, y_std = y.mean(axis=0), y.std(axis=0)
     y_std = np.where(y_std < 1e-12, 1.0, y_std)
     return TacoMLP(x_mean, x_std, y_mean, y_std, transform.log_mask, transform.shift,
-                   transform.y_cap, transform.c_min, transform.c_max, x_log_mask=x_log_mask)
+                   transform.y_cap, transform.c_min, transform.c_max, hidden=hidden,
+                   x_log_mask=x_log_mask)

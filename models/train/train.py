@@ -43,7 +43,7 @@ import torch
 from . import data as D
 from . import export as E
 from . import metrics as M
-from .model import (TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model, expand_inputs,
+from .model import (HIDDEN, TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model, expand_inputs,
                     model_from_state_dict, restandardise_outputs, widen_output_range)
 
 
@@ -96,6 +96,11 @@ def parse_args(argv=None):
     p.add_argument("--extra-val", nargs="*", default=[],
                    help="further validation datasets, reported under extra_validation")
     p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
+    p.add_argument("--hidden", type=int, nargs="+", default=list(HIDDEN),
+                   help="hidden layer widths (default: the predictor's)")
+    p.add_argument("--horizon-steps", type=int, default=D.HORIZON_STEPS,
+                   help="the datasets' horizon H in control steps: 100 (1 s) for the predictor "
+                        "F̂; longer for a horizon guard (models/README.md)")
     return p.parse_args(argv)
 
 
@@ -321,10 +326,11 @@ def main(argv=None) -> dict:
                                                 "models.train.train", *(argv or sys.argv[1:])])
     verify = not args.no_verify
     log(f"loading {args.data} ({args.model})")
-    train = D.concat([D.load_dataset(p, args.model, verify, args.limit) for p in args.data])
+    train = D.concat([D.load_dataset(p, args.model, verify, args.limit, args.horizon_steps) for p in args.data])
     n_plain, group_g = train.samples, None
     if args.group_data:
-        groups = [D.load_dataset(p, args.model, verify, args.group_limit)
+        groups = [D.load_dataset(p, args.model, verify, args.group_limit,
+                                 args.horizon_steps)
                   for p in args.group_data]
         sizes = {ds.gains_per_state for ds in groups}
         if len(sizes) != 1 or min(sizes) < 2:
@@ -353,8 +359,9 @@ def main(argv=None) -> dict:
                           crashed=train.crashed[pick], traj_kind=train.traj_kind[pick])
         log(f"bootstrap resample of {train.samples} rows (seed {args.seed}), "
             f"{len(np.unique(pick))} distinct")
-    val = D.load_dataset(args.val, args.model, verify, args.val_limit)
-    rank = D.load_dataset(args.rank, args.model, verify) if args.rank else None
+    val = D.load_dataset(args.val, args.model, verify, args.val_limit, args.horizon_steps)
+    rank = (D.load_dataset(args.rank, args.model, verify, horizon_steps=args.horizon_steps)
+            if args.rank else None)
     if val.manifest["checksum"] == train.manifest["checksum"]:
         raise SystemExit("--val must be a different dataset from --data")
     bounds = train.manifest["config"]["gain_bounds"]
@@ -406,7 +413,8 @@ def main(argv=None) -> dict:
         penalty = D.crash_penalty(train.measures, train.crashed)
         c_tr = D.targets(train, penalty)
         transform = TargetTransform(args.target_transform, c_tr)
-        model = build_model(train.x, c_tr, transform, D.input_log_mask(args.model))
+        model = build_model(train.x, c_tr, transform, D.input_log_mask(args.model),
+                            hidden=args.hidden)
     baseline = c_tr.mean(axis=0, dtype=np.float64)  # the predict-the-mean baseline
     history = []
     if args.resume:
@@ -452,7 +460,7 @@ def main(argv=None) -> dict:
     log("evaluating")
     validation = evaluate(model, val, penalty, baseline, args.cost_weights, rank)
     for path in args.extra_val:
-        extra = D.load_dataset(path, args.model, verify)
+        extra = D.load_dataset(path, args.model, verify, horizon_steps=args.horizon_steps)
         validation.setdefault("extra_validation", {})[path] = evaluate(
             model, extra, penalty, baseline, args.cost_weights,
             extra if extra.gains_per_state > 1 else None)

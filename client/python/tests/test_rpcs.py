@@ -104,6 +104,10 @@ def test_model_info(info):
     assert b.uniform_samples == 0 and b.perturbations > 0 and b.iterations > 0
     assert 0 < b.perturbation_std <= 1
     assert info.max_vehicles_per_request >= 3
+    # The shipped Full model's horizon guard: a longer horizon, a non-negative weight.
+    g = info.guard
+    assert g.model == "full_guard.json"
+    assert g.horizon_steps > info.horizon_steps and g.weight >= 0
 
 
 # -- OptimizeGains -----------------------------------------------------------------------------
@@ -120,8 +124,12 @@ def test_optimize_one_vehicle(client, info):
     assert close(c.predicted_cost, dot(info.default_weights.values, m), 1e-9)
     t = out.timing
     assert t.rows_evaluated == 64 + 2 * (64 + 32)  # a uniform round + 2 refinement iterations
+    # The shipped model's horizon guard scores the same rows (one more pass per round).
+    assert info.HasField("guard")
+    assert t.guard_rows_evaluated == t.rows_evaluated
+    assert c.HasField("guard_cost") and math.isfinite(c.guard_cost)
     if t.coalesced_requests <= 1:  # ran alone: its own forward passes
-        assert t.forward_passes == 3
+        assert t.forward_passes == 3 * 2
     assert t.compute_ms > 0 and t.queue_ms >= 0
 
 

@@ -39,6 +39,8 @@ pub enum MetadataError {
     GradOnnxPath { detail: String },
     #[error("field `ensemble`: {detail}")]
     Ensemble { detail: String },
+    #[error("field `guard`: {detail}")]
+    Guard { detail: String },
     /// `airframe_names` or `airframe_bounds`.
     #[error("field `{field}`: {detail}")]
     Airframes { field: &'static str, detail: String },
@@ -59,6 +61,7 @@ impl MetadataError {
             Self::OnnxPath { .. } => "onnx",
             Self::GradOnnxPath { .. } => "grad_onnx",
             Self::Ensemble { .. } => "ensemble",
+            Self::Guard { .. } => "guard",
             Self::Airframes { field, .. } => field,
         }
     }

@@ -55,6 +55,6 @@ pub mod runtime;
 pub use error::{InputError, MetadataError, ModelError, Result};
 pub use gradient::{CostGrad, CostGradient};
 pub use input::{Context, Gains, InputBatch, Lookahead, Obs, full_row, notraj_row};
-pub use metadata::{EnsembleSpec, ModelMetadata};
+pub use metadata::{EnsembleSpec, GuardSpec, ModelMetadata, Role};
 pub use predictor::{Predictor, PredictorConfig};
 pub use proposal::{ProposalMetadata, Proposer};

@@ -40,6 +40,10 @@ pub struct ModelMetadata {
     /// Optional ensemble for the pessimistic selection rule (issue 13; taco-tuner `select`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ensemble: Option<EnsembleSpec>,
+    /// Optional horizon guard (issue 13; taco-tuner `Guard`): a model of the same kind, inputs
+    /// and outputs trained on a longer horizon, whose J the search adds to this model's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guard: Option<GuardSpec>,
     pub input_name: String,
     pub output_name: String,
     pub input_dim: usize,
@@ -85,6 +89,30 @@ pub struct EnsembleSpec {
     /// How the members were trained (free text for GetModelInfo).
     #[serde(default)]
     pub description: String,
+}
+
+/// A model's horizon guard: its metadata file (relative to this one; a model of the same kind,
+/// input layout, outputs and gain bounds whose `horizon_steps` is longer than the predictor's,
+/// loaded as [`Role::Guard`]) and the weight λ of its J in the search's score
+/// J_F̂ + λ·J_guard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GuardSpec {
+    pub model: String,
+    /// λ ≥ 0 (0 evaluates the guard without letting it decide).
+    pub weight: f64,
+    /// How the guard was trained (free text for GetModelInfo).
+    #[serde(default)]
+    pub description: String,
+}
+
+/// What a model file is loaded as: the predictor F̂ (and its screen and ensemble members),
+/// whose horizon is [`HORIZON_STEPS`], or a horizon guard, whose horizon is longer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Role {
+    #[default]
+    Predictor,
+    Guard,
 }
 
 fn close(a: f64, b: f64) -> bool {
@@ -155,12 +183,18 @@ impl ModelMetadata {
 
     /// Reads, parses and validates a metadata file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_file_as(path, Role::Predictor)
+    }
+
+    /// Reads, parses and validates a metadata file as `role`.
+    pub fn from_file_as(path: impl AsRef<Path>, role: Role) -> Result<Self> {
         let path = path.as_ref();
         let meta: Self = read_json(path)?;
-        meta.validate().map_err(|source| ModelError::Metadata {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        meta.validate_as(role)
+            .map_err(|source| ModelError::Metadata {
+                path: path.to_path_buf(),
+                source,
+            })?;
         Ok(meta)
     }
 
@@ -173,6 +207,12 @@ impl ModelMetadata {
 
     /// Checks the metadata against the crate's contract; returns the model kind.
     pub fn validate(&self) -> std::result::Result<ModelKind, MetadataError> {
+        self.validate_as(Role::Predictor)
+    }
+
+    /// [`ModelMetadata::validate`] for a model loaded as `role`: a guard's horizon must be
+    /// longer than [`HORIZON_STEPS`] (at most 10 000 steps), and it names no guard of its own.
+    pub fn validate_as(&self, role: Role) -> std::result::Result<ModelKind, MetadataError> {
         if self.format != FORMAT {
             return Err(MetadataError::Format {
                 expected: FORMAT,
@@ -233,8 +273,30 @@ impl ModelMetadata {
         if let Some(detail) = names_diff(&MEASURE_UNITS, &self.output_units) {
             return Err(MetadataError::OutputUnits { detail });
         }
-        if self.horizon_steps != HORIZON_STEPS {
-            return Err(mismatch("horizon_steps", HORIZON_STEPS, self.horizon_steps));
+        match role {
+            Role::Predictor if self.horizon_steps != HORIZON_STEPS => {
+                return Err(mismatch("horizon_steps", HORIZON_STEPS, self.horizon_steps));
+            }
+            Role::Guard if !(HORIZON_STEPS + 1..=10_000).contains(&self.horizon_steps) => {
+                return Err(mismatch(
+                    "horizon_steps",
+                    format!("{}..=10000 (a guard's horizon)", HORIZON_STEPS + 1),
+                    self.horizon_steps,
+                ));
+            }
+            _ => {}
+        }
+        if let Some(g) = &self.guard {
+            let bad = |detail: String| Err(MetadataError::Guard { detail });
+            if role == Role::Guard {
+                return bad("a guard names no guard of its own".into());
+            }
+            if g.model.trim().is_empty() {
+                return bad("model is an empty path".into());
+            }
+            if !(g.weight.is_finite() && g.weight >= 0.0) {
+                return bad(format!("weight must be finite and >= 0, got {}", g.weight));
+            }
         }
         if !close(self.dt_s, CONTROL_DT_S) {
             return Err(mismatch("dt_s", CONTROL_DT_S, self.dt_s));
@@ -390,6 +452,13 @@ impl ModelMetadata {
     pub fn proposal_model_path(&self, json_path: &Path) -> Option<PathBuf> {
         let dir = json_path.parent().unwrap_or(Path::new("."));
         self.proposal_model.as_ref().map(|g| dir.join(g))
+    }
+
+    /// The horizon guard's metadata file (`guard.model`), if any, resolved like
+    /// [`ModelMetadata::onnx_path`].
+    pub fn guard_path(&self, json_path: &Path) -> Option<PathBuf> {
+        let dir = json_path.parent().unwrap_or_else(|| Path::new("."));
+        self.guard.as_ref().map(|g| dir.join(&g.model))
     }
 
     /// The ensemble members' metadata files, resolved like [`ModelMetadata::onnx_path`]

@@ -12,7 +12,7 @@ use crate::input::{Context, Gains, InputBatch};
 use taco_core::ModelKind;
 use taco_core::{GainBounds, NUM_MEASURES};
 
-use crate::metadata::ModelMetadata;
+use crate::metadata::{ModelMetadata, Role};
 
 /// Session settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -185,6 +185,16 @@ impl Predictor {
     /// Loads with an explicit config. Validates the metadata against the contract, then the
     /// session's input and output against the metadata.
     pub fn load_with(json_path: impl AsRef<Path>, config: PredictorConfig) -> Result<Self> {
+        Self::load_as(json_path, config, Role::Predictor)
+    }
+
+    /// [`Predictor::load_with`] for a model file of `role` (a horizon guard's metadata has a
+    /// longer horizon; see [`Role`]).
+    pub fn load_as(
+        json_path: impl AsRef<Path>,
+        config: PredictorConfig,
+        role: Role,
+    ) -> Result<Self> {
         let json_path = json_path.as_ref().to_path_buf();
         if config.intra_threads == 0 {
             return Err(ModelError::Config("intra_threads must be ≥ 1".into()));
@@ -192,7 +202,7 @@ impl Predictor {
         if config.max_batch == 0 {
             return Err(ModelError::Config("max_batch must be ≥ 1".into()));
         }
-        let metadata = ModelMetadata::from_file(&json_path)?;
+        let metadata = ModelMetadata::from_file_as(&json_path, role)?;
         let kind = metadata
             .kind()
             .expect("validated metadata has a known name");

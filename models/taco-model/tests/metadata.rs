@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 use taco_core::ModelKind;
-use taco_model::{MetadataError, ModelError, ModelMetadata, Predictor};
+use taco_model::{MetadataError, ModelError, ModelMetadata, Predictor, PredictorConfig, Role};
 
 mod common;
 
@@ -298,6 +298,48 @@ fn optional_ensemble() {
             "{e}"
         );
     }
+}
+
+#[test]
+fn optional_guard_and_the_guard_role() {
+    let mut v = base("full");
+    v["guard"] = json!({"model": "sub/g.json", "weight": 0.3, "description": "2 s"});
+    let m = parse(&v).unwrap();
+    m.validate().unwrap();
+    assert_eq!(
+        m.guard_path(Path::new("models/full.json")),
+        Some(PathBuf::from("models/sub/g.json"))
+    );
+    assert_eq!(
+        parse(&base("full"))
+            .unwrap()
+            .guard_path(Path::new("m.json")),
+        None
+    );
+    for bad in [
+        json!({"model": " ", "weight": 1.0}),
+        json!({"model": "g.json", "weight": -0.1}),
+    ] {
+        let e = refusal(|v| v["guard"] = bad.clone());
+        assert_field(&e, "guard");
+    }
+    // A guard's horizon is longer than the predictor's; a predictor's is exactly 100 steps.
+    let as_guard = |v: &Value| parse(v).unwrap().validate_as(Role::Guard);
+    let mut g = base("full");
+    assert_field(&as_guard(&g).unwrap_err(), "horizon_steps");
+    g["horizon_steps"] = json!(200);
+    as_guard(&g).unwrap();
+    assert_field(&parse(&g).unwrap().validate().unwrap_err(), "horizon_steps");
+    g["horizon_steps"] = json!(10_001);
+    assert_field(&as_guard(&g).unwrap_err(), "horizon_steps");
+    // A guard names no guard of its own.
+    g["horizon_steps"] = json!(200);
+    g["guard"] = json!({"model": "g.json", "weight": 1.0});
+    assert_field(&as_guard(&g).unwrap_err(), "guard");
+    // The fixture guard loads as a guard and is refused as a predictor.
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_full_guard.json");
+    Predictor::load_as(&fx, PredictorConfig::default(), Role::Guard).unwrap();
+    assert!(Predictor::load(&fx).is_err());
 }
 
 fn tmp_json(name: &str, v: &Value) -> PathBuf {

@@ -2,7 +2,8 @@
 //! models/fixtures/*_parity.json) with their PyTorch outputs; full_screen is the Full model's
 //! screening model (kind "full", named by full.json's `screen_model`), full_m1..3 the other
 //! members of its ensemble (named by full.json's `ensemble`), full_airframe the multi-airframe
-//! model (issue 16).
+//! model (issue 16), full_guard the Full model's horizon guard (named by full.json's `guard`,
+//! loaded as [`Role::Guard`]: a 2 s horizon).
 //!
 //! Until the trained models land, a missing model is reported and the test passes. A model
 //! that exists (json or onnx) must load and match its fixture, or the test fails.
@@ -11,6 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
+use taco_model::{Predictor, Role};
 
 mod common;
 
@@ -19,14 +21,15 @@ const REQUIRE_SHIPPED: bool = true;
 /// Checks every shipped model present in `dir`; returns how many were checked.
 fn check_shipped(dir: &Path, require: bool) -> usize {
     let mut checked = 0;
-    for (name, kind) in [
-        ("full", "full"),
-        ("notraj", "notraj"),
-        ("full_screen", "full"),
-        ("full_m1", "full"),
-        ("full_m2", "full"),
-        ("full_m3", "full"),
-        ("full_airframe", "full_airframe"),
+    for (name, kind, role) in [
+        ("full", "full", Role::Predictor),
+        ("notraj", "notraj", Role::Predictor),
+        ("full_screen", "full", Role::Predictor),
+        ("full_m1", "full", Role::Predictor),
+        ("full_m2", "full", Role::Predictor),
+        ("full_m3", "full", Role::Predictor),
+        ("full_airframe", "full_airframe", Role::Predictor),
+        ("full_guard", "full", Role::Guard),
     ] {
         let json = dir.join(format!("{name}.json"));
         let onnx = dir.join(format!("{name}.onnx"));
@@ -51,7 +54,8 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
             json.display(),
             fixture.display()
         );
-        let mut p = common::load(&json);
+        let mut p = Predictor::load_as(&json, common::config(), role)
+            .unwrap_or_else(|e| panic!("loading {}: {e}", json.display()));
         assert_eq!(p.kind().name(), kind, "{}: metadata name", json.display());
         let parity = common::read_parity(&fixture);
         let worst = common::check_parity(&mut p, &parity, &format!("shipped {name}"));
@@ -67,7 +71,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
 #[test]
 fn shipped_models_match_pytorch() {
     let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
-    eprintln!("shipped models checked: {n}/7");
+    eprintln!("shipped models checked: {n}/8");
     let full = common::load(&common::manifest_dir().join("../full.json"));
     assert_eq!(
         full.metadata().screen_model.as_deref(),
@@ -81,6 +85,11 @@ fn shipped_models_match_pytorch() {
         .expect("full.json names its ensemble")
         .members;
     assert_eq!(members, &["full_m1.json", "full_m2.json", "full_m3.json"]);
+    assert_eq!(
+        full.metadata().guard.as_ref().map(|g| g.model.as_str()),
+        Some("full_guard.json"),
+        "full.json names its horizon guard"
+    );
 }
 
 /// A models/ look-alike built from the tiny fixtures, in a temp dir.
@@ -88,15 +97,17 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("taco-model-shipped-{tag}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join("fixtures")).unwrap();
-    // The screening model's stand-in is tiny_full.
-    for (name, src) in [
-        ("full", "full"),
-        ("notraj", "notraj"),
-        ("full_screen", "full"),
-        ("full_m1", "full"),
-        ("full_m2", "full"),
-        ("full_m3", "full"),
-        ("full_airframe", "full_airframe"),
+    // The screening model's and the guard's stand-in is tiny_full (the guard with
+    // tiny_full_guard's metadata: a 2 s horizon).
+    for (name, src, meta_src) in [
+        ("full", "full", "full"),
+        ("notraj", "notraj", "notraj"),
+        ("full_screen", "full", "full"),
+        ("full_m1", "full", "full"),
+        ("full_m2", "full", "full"),
+        ("full_m3", "full", "full"),
+        ("full_airframe", "full_airframe", "full_airframe"),
+        ("full_guard", "full", "full_guard"),
     ] {
         std::fs::copy(
             common::fixture(&format!("tiny_{src}.onnx")),
@@ -106,7 +117,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
         let read = |f: &str| -> Value {
             serde_json::from_str(&std::fs::read_to_string(common::fixture(f)).unwrap()).unwrap()
         };
-        let mut meta = read(&format!("tiny_{src}.json"));
+        let mut meta = read(&format!("tiny_{meta_src}.json"));
         meta["onnx"] = json!(format!("{name}.onnx"));
         std::fs::write(dir.join(format!("{name}.json")), meta.to_string()).unwrap();
         if with_fixture {
@@ -126,7 +137,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
 
 #[test]
 fn shipped_check_passes_on_a_complete_dir() {
-    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 7);
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 8);
 }
 
 #[test]

@@ -14,8 +14,9 @@ use taco_proto::{
 };
 use taco_tuner::adapt::AdaptConfig;
 use taco_tuner::api::{
-    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, Limits, ModelInfo, OptimizeOutcome,
-    OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
+    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, GuardInfo, Limits, ModelInfo,
+    OptimizeOutcome, OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo,
+    Work,
 };
 
 /// Validates and converts an OptimizeGains request (the vehicle count is checked before any
@@ -71,6 +72,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         screen_rows_evaluated,
         proposal_rows_evaluated,
         ensemble_rows_evaluated,
+        guard_rows_evaluated,
         predictor_mflops,
         coalesced_requests,
     } = *w;
@@ -83,6 +85,7 @@ pub fn timing_to_pb(queue: Duration, w: &Work) -> pb::Timing {
         screen_rows_evaluated: screen_rows_evaluated as u64,
         proposal_rows_evaluated: proposal_rows_evaluated as u64,
         ensemble_rows_evaluated: ensemble_rows_evaluated as u64,
+        guard_rows_evaluated: guard_rows_evaluated as u64,
         predictor_mflops,
     }
 }
@@ -96,6 +99,7 @@ fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
         selection,
         answer,
         ensemble,
+        guard_cost,
     } = c;
     pb::GainChoice {
         vehicle_id,
@@ -106,6 +110,7 @@ fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
         answer: answer_to_pb(answer) as i32,
         ensemble_cost_mean: ensemble.map(|e| e.0),
         ensemble_cost_std: ensemble.map(|e| e.1),
+        guard_cost,
     }
 }
 
@@ -292,6 +297,7 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         search_modes,
         selection_rules,
         airframes,
+        guard,
     } = info;
     pb::ModelInfo {
         name: name.clone(),
@@ -320,7 +326,23 @@ pub fn model_info_to_pb(info: &ModelInfo) -> pb::ModelInfo {
         search_modes: search_modes.iter().map(search_mode_info_to_pb).collect(),
         selection_rules: selection_rules.iter().map(selection_info_to_pb).collect(),
         airframes: Some(airframes_to_pb(airframes)),
+        guard: guard.as_ref().map(guard_info_to_pb),
         hosted_models: Vec::new(),
+    }
+}
+
+fn guard_info_to_pb(g: &GuardInfo) -> pb::HorizonGuardInfo {
+    let GuardInfo {
+        model,
+        weight,
+        horizon_steps,
+        description,
+    } = g;
+    pb::HorizonGuardInfo {
+        model: model.clone(),
+        weight: *weight,
+        horizon_steps: *horizon_steps,
+        description: description.clone(),
     }
 }
 

@@ -8,15 +8,16 @@ use taco_core::{
     Airframe, BudgetRequest, FieldError, GAIN_NAMES, GainBounds, Gains, ModelKind, NUM_GAINS,
     NUM_MEASURES, SearchBudget, SearchMode, Selection, VehicleQuery,
 };
-use taco_model::{ModelError, Predictor, PredictorConfig, Proposer};
+use taco_model::{ModelError, Predictor, PredictorConfig, Proposer, Role};
 use taco_sim::datagen::query_lookahead;
 use taco_tuner::adapt::{AdaptError, AdaptProblem};
 use taco_tuner::select::{PessimisticRule, Selected};
-use taco_tuner::{BatchPredictor, GainProposer, Query, RngStream, SearchError};
+use taco_tuner::{BatchPredictor, GainProposer, Guard, Query, RngStream, SearchError};
 
 pub use taco_tuner::api::{
-    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, Limits, ModelInfo, OptimizeOutcome,
-    OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo, Work,
+    AdaptOutcome, AdaptRequest, AirframeInfo, GainChoice, GuardInfo, Limits, ModelInfo,
+    OptimizeOutcome, OptimizeRequest, PredictOutcome, PredictionRow, SearchModeInfo, SelectionInfo,
+    Work,
 };
 
 use crate::error::ServerError;
@@ -32,6 +33,9 @@ pub struct EngineConfig {
     /// matches the full search's closed-loop quality at 43× fewer FLOPs on 2 750 validation
     /// flights; docs/results.md, issue 14).
     pub default_budget: BudgetRequest,
+    /// The horizon guard's weight λ (models whose metadata names a guard): `None` keeps the
+    /// metadata's; 0 switches the guard off (it is then not evaluated).
+    pub guard_weight: Option<f64>,
 }
 
 /// A validated OptimizeGains request: its search queries and resolved budget.
@@ -58,6 +62,8 @@ struct Rows {
     proposal: usize,
     /// The ensemble members other than F̂ (pessimistic selection).
     ensemble: usize,
+    /// The horizon guard (Full and Proposal searches of a model with a guard).
+    guard: usize,
 }
 
 impl PreparedOptimize {
@@ -76,8 +82,9 @@ impl PreparedOptimize {
             full,
             proposal,
             ensemble,
+            guard,
         } = self.rows;
-        screen + full + proposal + ensemble
+        screen + full + proposal + ensemble + guard
     }
 
     /// The resolved budget.
@@ -100,6 +107,9 @@ pub struct Engine {
     ensemble: Vec<ModelPredictor>,
     /// The pessimistic rule's settings (κ from the model metadata).
     rule: PessimisticRule,
+    /// The horizon guard and its weight λ > 0 (when the metadata names one and the config does
+    /// not switch it off).
+    guard: Option<(ModelPredictor, f64)>,
     /// The gradient graph (Full models that ship one): needed by AdaptTrajectory.
     gradient: Option<GradModel>,
     kind: ModelKind,
@@ -166,12 +176,16 @@ struct Flops {
     proposal: f64,
     /// One row on an ensemble member other than F̂ (their mean; 0 without an ensemble).
     ensemble: f64,
+    /// One row on the horizon guard (0 without one).
+    guard: f64,
 }
 
 /// Rows on each network for one vehicle (`warm`: it sends its current gains) at budget `b`
-/// with `heads` proposals and `members` ensemble members (F̂ included).
-fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize) -> Rows {
+/// with `heads` proposals, `members` ensemble members (F̂ included) and, when `guarded`, a
+/// horizon guard (it scores the rows of Full and Proposal searches on F̂).
+fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize, guarded: bool) -> Rows {
     let (screen, mut full) = b.rows_per_vehicle(warm, heads);
+    let guard = if guarded && guards(b.mode) { full } else { 0 };
     let mut ensemble = 0;
     if b.selection == Selection::Pessimistic {
         let n = taco_tuner::select::pessimistic_rows(warm);
@@ -183,7 +197,14 @@ fn rows_of(b: &SearchBudget, warm: bool, heads: usize, members: usize) -> Rows {
         full,
         proposal: usize::from(b.mode == SearchMode::Proposal),
         ensemble,
+        guard,
     }
+}
+
+/// Whether a horizon guard scores the searches of `mode` (the rounds on F̂ of Full and
+/// Proposal; a cascade's rounds run on its screen).
+fn guards(mode: SearchMode) -> bool {
+    matches!(mode, SearchMode::Full | SearchMode::Proposal)
 }
 
 impl Flops {
@@ -191,7 +212,8 @@ impl Flops {
         (r.screen as f64 * self.per_row.0
             + r.full as f64 * self.per_row.1
             + r.proposal as f64 * self.proposal
-            + r.ensemble as f64 * self.ensemble)
+            + r.ensemble as f64 * self.ensemble
+            + r.guard as f64 * self.guard)
             / 1e6
     }
 }
@@ -232,6 +254,7 @@ fn gain_choice(id: &str, c: Selected) -> GainChoice {
         selection,
         answer,
         ensemble,
+        guard_cost,
     } = c;
     GainChoice {
         vehicle_id: id.to_owned(),
@@ -241,6 +264,7 @@ fn gain_choice(id: &str, c: Selected) -> GainChoice {
         selection,
         answer,
         ensemble,
+        guard_cost,
     }
 }
 
@@ -306,6 +330,45 @@ impl Engine {
             check_like(&predictor, &m, "ensemble member")?;
             ensemble.push(m);
         }
+        let guard = match (
+            predictor.metadata().guard_path(predictor.json_path()),
+            &predictor.metadata().guard,
+        ) {
+            (Some(path), Some(spec)) => {
+                let weight = config.guard_weight.unwrap_or(spec.weight);
+                if !(weight.is_finite() && weight >= 0.0) {
+                    return Err(ServerError::invalid(
+                        "config.guard_weight",
+                        format!("must be finite and >= 0, got {weight}"),
+                    ));
+                }
+                if weight > 0.0 {
+                    let g = Predictor::load_as(&path, predictor.config().clone(), Role::Guard)?;
+                    check_like(&predictor, &g, "guard")?;
+                    Some((g, weight))
+                } else {
+                    None
+                }
+            }
+            _ => None,
+        };
+        let guard_flops = guard
+            .as_ref()
+            .map_or(0.0, |(g, _)| g.metadata().flops_per_row().unwrap_or(0.0));
+        let guard_info = guard.as_ref().map(|(g, weight)| GuardInfo {
+            model: g
+                .json_path()
+                .file_name()
+                .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
+            weight: *weight,
+            horizon_steps: g.metadata().horizon_steps,
+            description: predictor
+                .metadata()
+                .guard
+                .as_ref()
+                .map_or_else(String::new, |s| s.description.clone()),
+        });
+        let guard = guard.map(|(g, w)| (ModelPredictor::new(g), w));
         let (kappa, ensemble_desc) = match &predictor.metadata().ensemble {
             Some(e) => (
                 e.kappa,
@@ -410,9 +473,11 @@ impl Engine {
             per_row: flops_per_row,
             proposal: proposal_flops,
             ensemble: ensemble_flops,
+            guard: guard_flops,
         };
         let members = 1 + ensemble.len();
-        let mflops = |b: &SearchBudget| flops.mflops(&rows_of(b, true, heads, members));
+        let guarded = guard.is_some();
+        let mflops = |b: &SearchBudget| flops.mflops(&rows_of(b, true, heads, members, guarded));
         let budget_of = |m: SearchMode| {
             if m == mode {
                 default_budget
@@ -497,6 +562,7 @@ impl Engine {
             search_modes,
             selection_rules,
             airframes: AirframeInfo::new(meta.airframe_box()),
+            guard: guard_info,
         };
         Ok(Self {
             predictor,
@@ -505,6 +571,7 @@ impl Engine {
             flops,
             ensemble,
             rule: PessimisticRule { kappa },
+            guard,
             gradient,
             kind,
             bounds,
@@ -531,8 +598,13 @@ impl Engine {
 
     /// MFLOPs per vehicle that sends its current gains at budget `b` (every network).
     pub fn mflops_per_vehicle(&self, b: &SearchBudget) -> f64 {
-        self.flops
-            .mflops(&rows_of(b, true, self.heads(), 1 + self.ensemble.len()))
+        self.flops.mflops(&rows_of(
+            b,
+            true,
+            self.heads(),
+            1 + self.ensemble.len(),
+            self.guard.is_some(),
+        ))
     }
 
     pub fn limits(&self) -> &Limits {
@@ -617,6 +689,7 @@ impl Engine {
         let seed = seed.unwrap_or(0);
         let round_rows = vehicles.len() * per_round;
         let members = 1 + self.ensemble.len();
+        let guarded = self.guard.is_some();
         let mut rows = Rows::default();
         let queries = vehicles
             .iter()
@@ -631,12 +704,13 @@ impl Engine {
                     v.airframe.as_ref(),
                     &format!("vehicles[{i}].airframe"),
                 )?;
-                let r = rows_of(&cfg, current.is_some(), heads, members);
+                let r = rows_of(&cfg, current.is_some(), heads, members, guarded);
                 rows = Rows {
                     screen: rows.screen + r.screen,
                     full: rows.full + r.full,
                     proposal: rows.proposal + r.proposal,
                     ensemble: rows.ensemble + r.ensemble,
+                    guard: rows.guard + r.guard,
                 };
                 Ok(Query {
                     context: self.context(v),
@@ -699,8 +773,14 @@ impl Engine {
                 format!("the model has no {what} model"),
             )))
         };
+        let guard = self.guard.as_mut().map(|(predictor, weight)| Guard {
+            predictor,
+            weight: *weight,
+        });
         match cfg.mode {
-            SearchMode::Full => taco_tuner::search(&mut self.predictor, &self.bounds, queries, cfg),
+            SearchMode::Full => {
+                taco_tuner::search_guarded(&mut self.predictor, guard, &self.bounds, queries, cfg)
+            }
             SearchMode::Cascade => match self.screen.as_mut() {
                 Some(screen) => taco_tuner::cascade_search(
                     screen,
@@ -712,9 +792,14 @@ impl Engine {
                 None => missing("screening"),
             },
             SearchMode::Proposal => match self.proposer.as_mut() {
-                Some(pi) => {
-                    taco_tuner::proposal_search(pi, &mut self.predictor, &self.bounds, queries, cfg)
-                }
+                Some(pi) => taco_tuner::proposal_search_guarded(
+                    pi,
+                    &mut self.predictor,
+                    guard,
+                    &self.bounds,
+                    queries,
+                    cfg,
+                ),
                 None => missing("proposal"),
             },
         }
@@ -729,6 +814,7 @@ impl Engine {
             screen_rows_evaluated: rows.screen,
             proposal_rows_evaluated: rows.proposal,
             ensemble_rows_evaluated: rows.ensemble,
+            guard_rows_evaluated: rows.guard,
             predictor_mflops: self.flops.mflops(&rows),
             coalesced_requests: shared,
         }
@@ -841,6 +927,7 @@ impl Engine {
                     full: stats.rows_evaluated,
                     proposal: stats.proposal_rows_evaluated,
                     ensemble: ensemble_rows,
+                    guard: stats.guard_rows_evaluated,
                 },
                 1,
             ),
@@ -1291,6 +1378,83 @@ mod tests {
             ..request(vec![query("a", 0.0)], None)
         };
         assert_eq!(invalid_field(plain.optimize(r)), "budget.mode");
+    }
+
+    #[test]
+    fn a_model_with_a_guard_scores_every_search_row_on_it() {
+        let mut e = engine("tiny_guarded.json", EngineConfig::default());
+        let info = e.info().clone();
+        let g = info.guard.clone().expect("tiny_guarded names a guard");
+        assert_eq!(
+            (g.model.as_str(), g.weight, g.horizon_steps),
+            ("tiny_full_guard.json", 1.0, 200)
+        );
+        let mut warm = query("warm", 0.2);
+        warm.current_gains = Some(Gains::from_array([
+            9.0, 9.0, 12.0, 5.0, 5.0, 8.0, 450.0, 40.0,
+        ]));
+        let vehicles = vec![query("cold", 0.0), warm];
+        let mut off = engine(
+            "tiny_guarded.json",
+            EngineConfig {
+                guard_weight: Some(0.0),
+                ..EngineConfig::default()
+            },
+        );
+        assert_eq!(off.info().guard, None);
+        let unguarded = engine("tiny_cascade.json", EngineConfig::default());
+        assert_eq!(off.info().search_modes, unguarded.info().search_modes);
+        for mode in [SearchMode::Proposal, SearchMode::Full, SearchMode::Cascade] {
+            let r = OptimizeRequest {
+                budget: BudgetRequest {
+                    mode: Some(mode),
+                    ..BudgetRequest::default()
+                },
+                ..request(vehicles.clone(), Some(5))
+            };
+            let on = e.optimize(r.clone()).unwrap();
+            let plain = off.optimize(r).unwrap();
+            assert_eq!(plain.work.guard_rows_evaluated, 0);
+            assert!(plain.choices.iter().all(|c| c.guard_cost.is_none()));
+            if mode == SearchMode::Cascade {
+                // A cascade's rounds run on its screen: the guard does not take part.
+                assert_eq!(on.work.guard_rows_evaluated, 0);
+                assert_eq!(on.choices, plain.choices);
+                continue;
+            }
+            assert_eq!(
+                on.work.guard_rows_evaluated, on.work.rows_evaluated,
+                "{mode}"
+            );
+            assert_eq!(on.work.rows_evaluated, plain.work.rows_evaluated);
+            assert!(on.work.predictor_mflops > plain.work.predictor_mflops);
+            for c in &on.choices {
+                let j_g = c
+                    .guard_cost
+                    .expect("a guarded answer carries the guard's J");
+                assert!(j_g.is_finite() && c.cost.is_finite(), "{c:?}");
+            }
+        }
+        // The rows FLOPs of GetModelInfo count the guard too.
+        let m = |e: &Engine, mode: SearchMode| {
+            e.info()
+                .search_modes
+                .iter()
+                .find(|i| i.mode == mode)
+                .map(|i| i.mflops_per_vehicle)
+                .unwrap()
+        };
+        assert!(m(&e, SearchMode::Proposal) > m(&off, SearchMode::Proposal));
+        assert_eq!(m(&e, SearchMode::Cascade), m(&off, SearchMode::Cascade));
+        let bad = Engine::load(
+            fixture("tiny_guarded.json"),
+            1,
+            EngineConfig {
+                guard_weight: Some(-1.0),
+                ..EngineConfig::default()
+            },
+        );
+        assert_eq!(invalid_field(bad), "config.guard_weight");
     }
 
     #[test]

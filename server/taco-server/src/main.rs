@@ -84,6 +84,10 @@ struct Args {
     /// Unset: argmin.
     #[arg(long, env = "TACO_SELECTION", value_parser = parse_selection)]
     selection: Option<Selection>,
+    /// Weight λ of the horizon guard's J in the search's score J_F̂ + λ·J_guard, for models
+    /// whose metadata names a guard [default: the metadata's]; 0 switches the guard off.
+    #[arg(long, env = "TACO_GUARD_WEIGHT")]
+    guard_weight: Option<f64>,
     /// Requests queued or running at once; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACO_MAX_PENDING", default_value_t = ServeConfig::default().max_pending)]
     max_pending: usize,
@@ -396,6 +400,7 @@ fn main() -> ExitCode {
             confirm: args.confirm,
             selection: args.selection,
         },
+        guard_weight: args.guard_weight,
     };
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())

@@ -104,6 +104,8 @@ pub struct GainChoice {
     pub answer: Answer,
     /// Pessimistic rule: the ensemble's mean and standard deviation of J for the answer.
     pub ensemble: Option<(f64, f64)>,
+    /// A model with a horizon guard: the guard's J for the answer.
+    pub guard_cost: Option<f64>,
 }
 
 impl GainChoice {
@@ -123,6 +125,7 @@ impl GainChoice {
             selection: Selection::Argmin,
             answer: Answer::CurrentGains,
             ensemble: None,
+            guard_cost: None,
         }
     }
 }
@@ -141,6 +144,8 @@ pub struct Work {
     /// Rows of the pessimistic selection on the ensemble members other than F̂ (its rows on F̂
     /// are in `rows_evaluated`).
     pub ensemble_rows_evaluated: usize,
+    /// Rows of the horizon guard (the same candidates as the search's rows on F̂).
+    pub guard_rows_evaluated: usize,
     /// FLOPs of those rows on all the networks, in millions (0 when the model metadata does not
     /// record its layer widths).
     pub predictor_mflops: f64,
@@ -217,6 +222,19 @@ pub struct ModelInfo {
     pub selection_rules: Vec<SelectionInfo>,
     /// The airframes the model serves.
     pub airframes: AirframeInfo,
+    /// The horizon guard, when the model has one and it is on.
+    pub guard: Option<GuardInfo>,
+}
+
+/// A model's horizon guard as GetModelInfo reports it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuardInfo {
+    /// Its metadata file name.
+    pub model: String,
+    /// λ in the search's score J_F̂ + λ·J_guard.
+    pub weight: f64,
+    pub horizon_steps: u32,
+    pub description: String,
 }
 
 /// The airframes a model serves (issue 16).

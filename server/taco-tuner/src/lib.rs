@@ -118,6 +118,21 @@ pub struct Choice {
     pub predicted: [f32; NUM_MEASURES],
     /// Predicted J = wᵀc.
     pub cost: f64,
+    /// The horizon guard's J for these gains (searches with a [`Guard`] only).
+    pub guard_cost: Option<f64>,
+    /// What the search minimised: `cost`, plus λ·`guard_cost` with a guard.
+    pub score: f64,
+}
+
+/// A horizon guard (issue 13): a second predictor with F̂'s inputs and measures, trained on a
+/// longer horizon (models/train/train.py `--horizon-steps`), evaluated on every candidate row
+/// F̂ sees; the search minimises J_F̂ + λ·J_guard. F̂ looks 1 s ahead, and gains that hold the
+/// vehicle for 1 s can still let it diverge after it (a position loop's damping ratio
+/// kv / (2√kp) near 0: the crashes of docs/results.md); the guard sees that damage.
+pub struct Guard<'a, P> {
+    pub predictor: &'a mut P,
+    /// λ ≥ 0, finite.
+    pub weight: f64,
 }
 
 /// Counters of one search call.
@@ -130,6 +145,8 @@ pub struct SearchStats {
     pub screen_rows_evaluated: usize,
     /// Rows on the proposal network π (Proposal: one per vehicle).
     pub proposal_rows_evaluated: usize,
+    /// Rows on the horizon guard (the same rows as F̂'s rounds, with a [`Guard`]).
+    pub guard_rows_evaluated: usize,
 }
 
 /// Checks the bounds, the budget and every query against a predictor of row width `d`.
@@ -221,21 +238,50 @@ fn pass<P: BatchPredictor>(
     Ok(c)
 }
 
-/// Keeps the candidate if its cost is finite and below the best so far (NaN predictions never
-/// win; ties keep the earlier candidate).
+/// Keeps the candidate if its score is finite and below the best so far (NaN predictions never
+/// win; ties keep the earlier candidate). Without a guard the score is the cost.
 fn keep_best(
     best: &mut Option<Choice>,
     gains: [f64; NUM_GAINS],
     predicted: [f32; NUM_MEASURES],
     cost: f64,
+    guard_cost: Option<f64>,
+    score: f64,
 ) {
-    if cost.is_finite() && best.is_none_or(|b| cost < b.cost) {
+    if cost.is_finite() && score.is_finite() && best.is_none_or(|b| score < b.score) {
         *best = Some(Choice {
             gains,
             predicted,
             cost,
+            guard_cost,
+            score,
         });
     }
+}
+
+/// Checks a guard's row width and weight against a predictor of row width `d`.
+fn check_guard<P: BatchPredictor>(
+    d: usize,
+    guard: &Option<Guard<'_, P>>,
+) -> Result<(), SearchError<P::Error>> {
+    if let Some(g) = guard {
+        if g.predictor.input_dim() != d {
+            return Err(invalid(
+                "guard.input_dim",
+                format!(
+                    "{} differs from the predictor's {d}",
+                    g.predictor.input_dim()
+                ),
+            ));
+        }
+        if !(g.weight.is_finite() && g.weight >= 0.0) {
+            return Err(invalid(
+                "guard.weight",
+                format!("must be finite and >= 0, got {}", g.weight),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Every query's choice, or an error naming the first query without a finite cost.
@@ -261,8 +307,20 @@ pub fn search<P: BatchPredictor>(
     queries: &[Query],
     cfg: &SearchBudget,
 ) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>> {
+    search_guarded(predictor, None, bounds, queries, cfg)
+}
+
+/// [`search`] with an optional horizon [`Guard`] scoring every candidate beside F̂.
+pub fn search_guarded<P: BatchPredictor>(
+    predictor: &mut P,
+    guard: Option<Guard<'_, P>>,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>> {
     let d = predictor.input_dim();
     check_inputs(d, bounds, queries, cfg)?;
+    check_guard(d, &guard)?;
     if cfg.mode != SearchMode::Full {
         return Err(invalid(
             "mode",
@@ -273,7 +331,7 @@ pub fn search<P: BatchPredictor>(
     if queries.is_empty() {
         return Ok((Vec::new(), stats));
     }
-    let best = rounds(predictor, bounds, queries, cfg, &[], &mut stats)?;
+    let best = rounds(predictor, guard, bounds, queries, cfg, &[], &mut stats)?;
     Ok((choices(best)?, stats))
 }
 
@@ -283,6 +341,7 @@ pub fn search<P: BatchPredictor>(
 /// each query's best (`None`: no finite cost).
 fn rounds<P: BatchPredictor>(
     predictor: &mut P,
+    mut guard: Option<Guard<'_, P>>,
     bounds: &GainBounds,
     queries: &[Query],
     cfg: &SearchBudget,
@@ -322,9 +381,26 @@ fn rounds<P: BatchPredictor>(
         let c = pass(predictor, &x, cands.len(), "predictor")?;
         stats.forward_passes += 1;
         stats.rows_evaluated += cands.len();
+        let guarded = match guard.as_mut() {
+            Some(g) => {
+                let gc = pass(g.predictor, &x, cands.len(), "guard")?;
+                stats.forward_passes += 1;
+                stats.guard_rows_evaluated += cands.len();
+                Some((gc, g.weight))
+            }
+            None => None,
+        };
         for (j, c) in c.iter().enumerate() {
-            let i = owner[j];
-            keep_best(&mut best[i], cands[j], *c, cost(&queries[i].weights, c));
+            let w = &queries[owner[j]].weights;
+            let j_f = cost(w, c);
+            let (j_g, score) = match &guarded {
+                Some((gc, lambda)) => {
+                    let j_g = cost(w, &gc[j]);
+                    (Some(j_g), j_f + lambda * j_g)
+                }
+                None => (None, j_f),
+            };
+            keep_best(&mut best[owner[j]], cands[j], *c, j_f, j_g, score);
         }
     }
     Ok(best)
@@ -414,7 +490,7 @@ where
         for (j, c) in c.iter().enumerate() {
             let i = owner[j];
             let j_cost = cost(&queries[i].weights, c);
-            keep_best(&mut best[i], cands[j], *c, j_cost);
+            keep_best(&mut best[i], cands[j], *c, j_cost, None, j_cost);
             if j_cost.is_finite() && !anchor_row[j] {
                 screened[i].push((j_cost, cands[j]));
             }
@@ -442,7 +518,8 @@ where
     let mut out: Vec<Option<Choice>> = vec![None; queries.len()];
     for (j, c) in c.iter().enumerate() {
         let i = owner[j];
-        keep_best(&mut out[i], cands[j], *c, cost(&queries[i].weights, c));
+        let j_cost = cost(&queries[i].weights, c);
+        keep_best(&mut out[i], cands[j], *c, j_cost, None, j_cost);
     }
     Ok((choices(out)?, stats))
 }
@@ -463,8 +540,25 @@ where
     Q: GainProposer<Error = P::Error>,
     P: BatchPredictor,
 {
+    proposal_search_guarded(proposer, full, None, bounds, queries, cfg)
+}
+
+/// [`proposal_search`] with an optional horizon [`Guard`] scoring every candidate beside F̂.
+pub fn proposal_search_guarded<Q, P>(
+    proposer: &mut Q,
+    full: &mut P,
+    guard: Option<Guard<'_, P>>,
+    bounds: &GainBounds,
+    queries: &[Query],
+    cfg: &SearchBudget,
+) -> Result<(Vec<Choice>, SearchStats), SearchError<P::Error>>
+where
+    Q: GainProposer<Error = P::Error>,
+    P: BatchPredictor,
+{
     let d = full.input_dim();
     check_inputs(d, bounds, queries, cfg)?;
+    check_guard(d, &guard)?;
     if cfg.mode != SearchMode::Proposal {
         return Err(invalid(
             "mode",
@@ -527,7 +621,7 @@ where
                 .collect()
         })
         .collect();
-    let best = rounds(full, bounds, queries, cfg, &start, &mut stats)?;
+    let best = rounds(full, guard, bounds, queries, cfg, &start, &mut stats)?;
     Ok((choices(best)?, stats))
 }
 
@@ -967,5 +1061,113 @@ mod tests {
         };
         let e = proposal_search(&mut heads(), &mut wide, &bounds(), &[q], &cfg);
         assert_eq!(field(e.unwrap_err()), "proposer.input_dim");
+    }
+
+    /// A bowl whose minimum is somewhere else: the guard of the tests below.
+    fn other_bowl() -> Bowl {
+        Bowl {
+            target: [2.0, 2.0, 4.0, 8.0, 8.0, 12.0, 300.0, 40.0],
+            ..bowl()
+        }
+    }
+
+    /// Distance of `g` to `t` in normalised units.
+    fn dist(g: &[f64; NUM_GAINS], t: &[f64; NUM_GAINS]) -> f64 {
+        (0..NUM_GAINS)
+            .map(|k| ((g[k] - t[k]) / bounds().width(k)).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    #[test]
+    fn a_guard_moves_the_choice_and_reports_f_hat_and_the_guard_apart() {
+        let cfg = SearchBudget {
+            iterations: 3,
+            ..Default::default()
+        };
+        let qs = vec![query(0.0), query(0.5)];
+        let (plain, plain_stats) = search(&mut bowl(), &bounds(), &qs, &cfg).unwrap();
+        let mut g = other_bowl();
+        let guard = Guard {
+            predictor: &mut g,
+            weight: 10.0,
+        };
+        let (guarded, stats) =
+            search_guarded(&mut bowl(), Some(guard), &bounds(), &qs, &cfg).unwrap();
+        assert_eq!(stats.guard_rows_evaluated, stats.rows_evaluated);
+        assert_eq!(stats.rows_evaluated, plain_stats.rows_evaluated);
+        assert_eq!(stats.forward_passes, 2 * plain_stats.forward_passes);
+        assert_eq!(g.calls, cfg.iterations + 1);
+        let (a, b) = (bowl().target, other_bowl().target);
+        for (p, c) in plain.iter().zip(&guarded) {
+            assert_eq!(p.guard_cost, None);
+            assert_eq!(p.score, p.cost);
+            // λ = 10 pulls the choice to the guard's minimum; the prediction stays F̂'s.
+            assert!(dist(&c.gains, &b) < dist(&c.gains, &a), "{c:?}");
+            assert!(dist(&p.gains, &a) < dist(&p.gains, &b), "{p:?}");
+            let j_g = c.guard_cost.expect("a guarded choice has the guard's J");
+            assert!((c.score - (c.cost + 10.0 * j_g)).abs() < 1e-9);
+            assert!(c.cost > p.cost, "F̂'s own J is worse away from its minimum");
+        }
+    }
+
+    #[test]
+    fn a_zero_weight_guard_changes_no_choice() {
+        let cfg = SearchBudget::PROPOSAL;
+        let qs = vec![query(0.0), query(1.0)];
+        let (plain, _) = proposal_search(&mut heads(), &mut bowl(), &bounds(), &qs, &cfg).unwrap();
+        let mut g = other_bowl();
+        let guard = Guard {
+            predictor: &mut g,
+            weight: 0.0,
+        };
+        let (zero, stats) =
+            proposal_search_guarded(&mut heads(), &mut bowl(), Some(guard), &bounds(), &qs, &cfg)
+                .unwrap();
+        assert_eq!(stats.guard_rows_evaluated, stats.rows_evaluated);
+        for (p, z) in plain.iter().zip(&zero) {
+            assert_eq!(
+                (p.gains, p.predicted, p.cost),
+                (z.gains, z.predicted, z.cost)
+            );
+            assert!(z.guard_cost.is_some());
+        }
+    }
+
+    #[test]
+    fn a_bad_guard_is_refused_by_name() {
+        let cfg = SearchBudget::default();
+        let mut narrow = Bowl {
+            context: 2,
+            ..other_bowl()
+        };
+        let e = search_guarded(
+            &mut bowl(),
+            Some(Guard {
+                predictor: &mut narrow,
+                weight: 1.0,
+            }),
+            &bounds(),
+            &[query(0.0)],
+            &cfg,
+        );
+        assert!(matches!(e, Err(SearchError::InvalidArgument(f)) if f.field == "guard.input_dim"));
+        for w in [-1.0, f64::NAN, f64::INFINITY] {
+            let mut g = other_bowl();
+            let e = search_guarded(
+                &mut bowl(),
+                Some(Guard {
+                    predictor: &mut g,
+                    weight: w,
+                }),
+                &bounds(),
+                &[query(0.0)],
+                &cfg,
+            );
+            assert!(
+                matches!(e, Err(SearchError::InvalidArgument(f)) if f.field == "guard.weight"),
+                "weight {w}"
+            );
+        }
     }
 }

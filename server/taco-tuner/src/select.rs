@@ -36,6 +36,8 @@ pub struct Selected {
     pub answer: Answer,
     /// The ensemble's mean and standard deviation of J for the answer (pessimistic rule only).
     pub ensemble: Option<(f64, f64)>,
+    /// The horizon guard's J for the answer (a guarded search's answer only).
+    pub guard_cost: Option<f64>,
 }
 
 impl Selected {
@@ -48,6 +50,7 @@ impl Selected {
             selection: Selection::Argmin,
             answer: Answer::Search,
             ensemble: None,
+            guard_cost: c.guard_cost,
         }
     }
 }
@@ -179,6 +182,11 @@ pub fn pessimistic<P: BatchPredictor>(
                 selection: Selection::Pessimistic,
                 answer: kind[j],
                 ensemble: Some(stats),
+                guard_cost: if kind[j] == Answer::Search {
+                    choices[owner[j]].guard_cost
+                } else {
+                    None
+                },
             },
             None => Selected {
                 selection: Selection::Pessimistic,
@@ -252,6 +260,8 @@ mod tests {
             gains,
             predicted: [0.0; NUM_MEASURES],
             cost,
+            guard_cost: None,
+            score: cost,
         }
     }
 
