@@ -139,7 +139,8 @@ class TacoMLP(nn.Module):
 
 def model_from_state_dict(sd: dict) -> TacoMLP:
     """A model with the shapes, normalisation and weights of a saved state dict."""
-    linear = sorted(int(k.split(".")[1]) for k in sd if k.startswith("net.") and k.endswith(".weight"))
+    linear = sorted(int(k.split(".")[1]) for k in sd
+                    if k.startswith("net.") and k.endswith(".weight"))
     hidden = [sd[f"net.{i}.weight"].shape[0] for i in linear[:-1]]
     n = lambda k: sd[k].numpy()  # noqa: E731
     m = TacoMLP(n("x_mean"), n("x_std"), n("y_mean"), n("y_std"), n("log_mask"), n("shift"),

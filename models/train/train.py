@@ -43,8 +43,9 @@ import torch
 from . import data as D
 from . import export as E
 from . import metrics as M
-from .model import (HIDDEN, TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model, expand_inputs,
-                    model_from_state_dict, restandardise_outputs, widen_output_range)
+from .model import (HIDDEN, TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model,
+                    expand_inputs, model_from_state_dict, restandardise_outputs,
+                    widen_output_range)
 
 
 def parse_args(argv=None):
@@ -326,7 +327,8 @@ def main(argv=None) -> dict:
                                                 "models.train.train", *(argv or sys.argv[1:])])
     verify = not args.no_verify
     log(f"loading {args.data} ({args.model})")
-    train = D.concat([D.load_dataset(p, args.model, verify, args.limit, args.horizon_steps) for p in args.data])
+    train = D.concat([D.load_dataset(p, args.model, verify, args.limit, args.horizon_steps)
+                      for p in args.data])
     n_plain, group_g = train.samples, None
     if args.group_data:
         groups = [D.load_dataset(p, args.model, verify, args.group_limit,

@@ -99,7 +99,8 @@ pub struct EnsembleSpec {
 #[serde(deny_unknown_fields)]
 pub struct GuardSpec {
     pub model: String,
-    /// λ ≥ 0 (0 evaluates the guard without letting it decide).
+    /// λ ≥ 0 (0: the server does not load the guard; taco-server `--guard-weight` overrides
+    /// it).
     pub weight: f64,
     /// How the guard was trained (free text for GetModelInfo).
     #[serde(default)]

@@ -330,11 +330,13 @@ impl Engine {
             check_like(&predictor, &m, "ensemble member")?;
             ensemble.push(m);
         }
-        let guard = match (
-            predictor.metadata().guard_path(predictor.json_path()),
-            &predictor.metadata().guard,
-        ) {
-            (Some(path), Some(spec)) => {
+        let meta = predictor.metadata();
+        let guard = match meta
+            .guard
+            .as_ref()
+            .zip(meta.guard_path(predictor.json_path()))
+        {
+            Some((spec, path)) => {
                 let weight = config.guard_weight.unwrap_or(spec.weight);
                 if !(weight.is_finite() && weight >= 0.0) {
                     return Err(ServerError::invalid(
@@ -345,30 +347,26 @@ impl Engine {
                 if weight > 0.0 {
                     let g = Predictor::load_as(&path, predictor.config().clone(), Role::Guard)?;
                     check_like(&predictor, &g, "guard")?;
-                    Some((g, weight))
+                    Some((g, weight, spec.description.clone()))
                 } else {
                     None
                 }
             }
-            _ => None,
+            None => None,
         };
         let guard_flops = guard
             .as_ref()
-            .map_or(0.0, |(g, _)| g.metadata().flops_per_row().unwrap_or(0.0));
-        let guard_info = guard.as_ref().map(|(g, weight)| GuardInfo {
+            .map_or(0.0, |(g, _, _)| g.metadata().flops_per_row().unwrap_or(0.0));
+        let guard_info = guard.as_ref().map(|(g, weight, description)| GuardInfo {
             model: g
                 .json_path()
                 .file_name()
                 .map_or_else(String::new, |f| f.to_string_lossy().into_owned()),
             weight: *weight,
             horizon_steps: g.metadata().horizon_steps,
-            description: predictor
-                .metadata()
-                .guard
-                .as_ref()
-                .map_or_else(String::new, |s| s.description.clone()),
+            description: description.clone(),
         });
-        let guard = guard.map(|(g, w)| (ModelPredictor::new(g), w));
+        let guard = guard.map(|(g, w, _)| (ModelPredictor::new(g), w));
         let (kappa, ensemble_desc) = match &predictor.metadata().ensemble {
             Some(e) => (
                 e.kappa,

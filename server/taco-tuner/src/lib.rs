@@ -238,16 +238,20 @@ fn pass<P: BatchPredictor>(
     Ok(c)
 }
 
-/// Keeps the candidate if its score is finite and below the best so far (NaN predictions never
-/// win; ties keep the earlier candidate). Without a guard the score is the cost.
+/// Keeps the candidate if its score — `cost`, plus λ·J_guard when `guard` = (J_guard, λ) — is
+/// finite and below the best so far (NaN predictions never win; ties keep the earlier
+/// candidate).
 fn keep_best(
     best: &mut Option<Choice>,
     gains: [f64; NUM_GAINS],
     predicted: [f32; NUM_MEASURES],
     cost: f64,
-    guard_cost: Option<f64>,
-    score: f64,
+    guard: Option<(f64, f64)>,
 ) {
+    let (guard_cost, score) = match guard {
+        Some((j_g, lambda)) => (Some(j_g), cost + lambda * j_g),
+        None => (None, cost),
+    };
     if cost.is_finite() && score.is_finite() && best.is_none_or(|b| score < b.score) {
         *best = Some(Choice {
             gains,
@@ -392,15 +396,10 @@ fn rounds<P: BatchPredictor>(
         };
         for (j, c) in c.iter().enumerate() {
             let w = &queries[owner[j]].weights;
-            let j_f = cost(w, c);
-            let (j_g, score) = match &guarded {
-                Some((gc, lambda)) => {
-                    let j_g = cost(w, &gc[j]);
-                    (Some(j_g), j_f + lambda * j_g)
-                }
-                None => (None, j_f),
-            };
-            keep_best(&mut best[owner[j]], cands[j], *c, j_f, j_g, score);
+            let g = guarded
+                .as_ref()
+                .map(|(gc, lambda)| (cost(w, &gc[j]), *lambda));
+            keep_best(&mut best[owner[j]], cands[j], *c, cost(w, c), g);
         }
     }
     Ok(best)
@@ -490,7 +489,7 @@ where
         for (j, c) in c.iter().enumerate() {
             let i = owner[j];
             let j_cost = cost(&queries[i].weights, c);
-            keep_best(&mut best[i], cands[j], *c, j_cost, None, j_cost);
+            keep_best(&mut best[i], cands[j], *c, j_cost, None);
             if j_cost.is_finite() && !anchor_row[j] {
                 screened[i].push((j_cost, cands[j]));
             }
@@ -518,8 +517,13 @@ where
     let mut out: Vec<Option<Choice>> = vec![None; queries.len()];
     for (j, c) in c.iter().enumerate() {
         let i = owner[j];
-        let j_cost = cost(&queries[i].weights, c);
-        keep_best(&mut out[i], cands[j], *c, j_cost, None, j_cost);
+        keep_best(
+            &mut out[i],
+            cands[j],
+            *c,
+            cost(&queries[i].weights, c),
+            None,
+        );
     }
     Ok((choices(out)?, stats))
 }
