@@ -9,6 +9,11 @@
 //! gains instead. The sample gains and measures stay those of the generator (uniform gains,
 //! true rollouts), so a round is: train → fly with the model → add the states → retrain.
 //!
+//! The policy searches as the server would: the budget's mode (Full, or Proposal when the
+//! model names a gain proposal), the flight's current gains as the anchor the gain-scheduling
+//! loop sends, and the model's horizon guard at its metadata's weight (or
+//! [`TunerPolicyConfig::guard_weight`]), so a round's states are those the served tuner visits.
+//!
 //! Deterministic and sharded like `taco-sim datagen`: a flight's choices depend only on the
 //! flight (its random stream and the search's stream `(seed, state_index · 2¹⁶ + replan)`), and
 //! the search's result does not depend on which flights share a forward pass. It lives outside
@@ -18,11 +23,12 @@ use std::path::{Path, PathBuf};
 
 use rand::Rng;
 use taco_core::{
-    FieldError, GainBounds, Gains, ModelKind, NUM_MEASURES, Observation, SearchBudget,
+    FieldError, GainBounds, Gains, ModelKind, NUM_GAINS, NUM_MEASURES, Observation, SearchBudget,
+    SearchMode,
 };
-use taco_model::{ModelError, Predictor};
+use taco_model::{ModelError, Predictor, Proposer, Role};
 use taco_sim::datagen::{DatagenConfig, GainPolicy, PolicyFlight, query_lookahead, random_gains};
-use taco_tuner::{BatchPredictor, Query, RngStream, SearchError};
+use taco_tuner::{BatchPredictor, GainProposer, Guard, Query, RngStream, SearchError};
 
 /// Replans per flight the search's random streams leave room for (`state_index · 2¹⁶ + replan`).
 pub const REPLAN_STRIDE: u64 = 1 << 16;
@@ -36,6 +42,8 @@ pub enum DaggerError {
     Model(#[from] ModelError),
     #[error("gain search: {0}")]
     Search(#[from] SearchError<ModelError>),
+    #[error("{0}")]
+    Unsupported(String),
     #[error("hashing {path}: {source}", path = .path.display())]
     Hash {
         path: PathBuf,
@@ -59,15 +67,49 @@ impl BatchPredictor for Chunked {
     }
 }
 
+/// The model's gain proposal as the search's proposer (any number of rows per call).
+struct ChunkedProposer {
+    inner: Proposer,
+    max_batch: usize,
+}
+
+impl GainProposer for ChunkedProposer {
+    type Error = ModelError;
+
+    fn input_dim(&self) -> usize {
+        self.inner.input_dim()
+    }
+
+    fn heads(&self) -> usize {
+        self.inner.heads()
+    }
+
+    fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, ModelError> {
+        let d = self.inner.input_dim();
+        if rows <= self.max_batch || d == 0 {
+            return self.inner.propose(x, rows);
+        }
+        let mut out = Vec::with_capacity(rows * self.inner.heads());
+        for chunk in x.chunks(self.max_batch * d) {
+            out.extend(self.inner.propose(chunk, chunk.len() / d)?);
+        }
+        Ok(out)
+    }
+}
+
 /// Settings of the tuner policy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TunerPolicyConfig {
     /// Probability that a flight takes uniform gains instead of the tuner's at a replan.
     pub explore: f64,
-    /// The search budget per replan (the server's default is 256 + 2 × 512 rows).
+    /// The search budget per replan; its mode picks the search (Full or Proposal; the
+    /// server's defaults are [`SearchMode::default_budget`]).
     pub budget: SearchBudget,
     /// Seed of the search's random streams.
     pub seed: u64,
+    /// λ of the model's horizon guard: `None` takes the metadata's weight, 0 flies unguarded
+    /// (as `taco-server --guard-weight`). Ignored for a model without a guard.
+    pub guard_weight: Option<f64>,
 }
 
 impl Default for TunerPolicyConfig {
@@ -76,6 +118,7 @@ impl Default for TunerPolicyConfig {
             explore: 0.2,
             budget: SearchBudget::default(),
             seed: 0,
+            guard_weight: None,
         }
     }
 }
@@ -88,6 +131,14 @@ impl TunerPolicyConfig {
                 format!("must be in [0, 1], got {}", self.explore),
             ));
         }
+        if let Some(w) = self.guard_weight
+            && !(w.is_finite() && w >= 0.0)
+        {
+            return Err(FieldError::new(
+                "guard_weight",
+                format!("must be finite and >= 0, got {w}"),
+            ));
+        }
         self.budget.validate().map_err(|e| e.under("budget"))
     }
 }
@@ -95,6 +146,10 @@ impl TunerPolicyConfig {
 /// The learned tuner as the closed-loop flights' [`GainPolicy`].
 pub struct TunerPolicy {
     predictor: Chunked,
+    /// The gain proposal (Proposal mode).
+    proposer: Option<ChunkedProposer>,
+    /// The horizon guard and its λ (a model with a guard, λ > 0).
+    guard: Option<(Chunked, f64)>,
     kind: ModelKind,
     bounds: GainBounds,
     weights: [f64; NUM_MEASURES],
@@ -104,7 +159,8 @@ pub struct TunerPolicy {
 }
 
 impl TunerPolicy {
-    /// The policy of the model `json` (its metadata; the ONNX file beside it).
+    /// The policy of the model `json` (its metadata; the ONNX file beside it, and the gain
+    /// proposal and horizon guard it names).
     pub fn load(json: &Path, cfg: TunerPolicyConfig) -> Result<Self, DaggerError> {
         cfg.validate()?;
         let predictor = Predictor::load(json)?;
@@ -114,12 +170,65 @@ impl TunerPolicy {
                 source,
             })
         };
+        let meta = predictor.metadata();
+        let proposer = match cfg.budget.mode {
+            SearchMode::Full => None,
+            SearchMode::Proposal => {
+                let Some(path) = meta.proposal_model_path(json) else {
+                    return Err(DaggerError::Unsupported(format!(
+                        "mode proposal: the model {} names no proposal_model",
+                        json.display()
+                    )));
+                };
+                let inner = Proposer::load_for(&path, &predictor, predictor.config())?;
+                Some((
+                    ChunkedProposer {
+                        max_batch: predictor.config().max_batch,
+                        inner,
+                    },
+                    hash(&path)?,
+                ))
+            }
+            SearchMode::Cascade => {
+                return Err(DaggerError::Unsupported(
+                    "mode cascade: the on-policy flights search in full or proposal mode".into(),
+                ));
+            }
+        };
+        let guard = match meta.guard.as_ref().zip(meta.guard_path(json)) {
+            Some((spec, path)) => {
+                let weight = cfg.guard_weight.unwrap_or(spec.weight);
+                if weight > 0.0 {
+                    let g = Predictor::load_as(&path, predictor.config().clone(), Role::Guard)?;
+                    if g.input_dim() != predictor.input_dim() {
+                        return Err(DaggerError::Unsupported(format!(
+                            "the guard {} takes {} inputs, the model {}",
+                            path.display(),
+                            g.input_dim(),
+                            predictor.input_dim()
+                        )));
+                    }
+                    let sha = hash(&path)?;
+                    Some((Chunked(g), weight, sha))
+                } else {
+                    None
+                }
+            }
+            None => None,
+        };
         let record = serde_json::json!({
             "kind": "taco-tuner",
             "model": json.display().to_string(),
-            "model_name": predictor.metadata().name,
+            "model_name": meta.name,
             "metadata_sha256": hash(json)?,
             "onnx_sha256": hash(predictor.onnx_path())?,
+            "mode": cfg.budget.mode.name(),
+            "proposal_sha256": proposer.as_ref().map(|(_, sha)| sha),
+            "guard": guard.as_ref().map(|(g, weight, sha)| serde_json::json!({
+                "model": g.0.json_path().display().to_string(),
+                "metadata_sha256": sha,
+                "weight": weight,
+            })),
             "explore": cfg.explore,
             "budget": cfg.budget,
             "search_seed": cfg.seed,
@@ -129,9 +238,37 @@ impl TunerPolicy {
             bounds: predictor.gain_bounds(),
             weights: predictor.default_weights(),
             predictor: Chunked(predictor),
+            proposer: proposer.map(|(p, _)| p),
+            guard: guard.map(|(g, w, _)| (g, w)),
             cfg,
             record,
         })
+    }
+
+    /// The search of [`TunerPolicyConfig::budget`]'s mode on `queries`.
+    fn search(&mut self, queries: &[Query]) -> Result<Vec<taco_tuner::Choice>, DaggerError> {
+        let guard = self.guard.as_mut().map(|(predictor, weight)| Guard {
+            predictor,
+            weight: *weight,
+        });
+        let (choices, _) = match self.proposer.as_mut() {
+            Some(pi) => taco_tuner::proposal_search_guarded(
+                pi,
+                &mut self.predictor,
+                guard,
+                &self.bounds,
+                queries,
+                &self.cfg.budget,
+            )?,
+            None => taco_tuner::search_guarded(
+                &mut self.predictor,
+                guard,
+                &self.bounds,
+                queries,
+                &self.cfg.budget,
+            )?,
+        };
+        Ok(choices)
     }
 }
 
@@ -179,17 +316,12 @@ impl GainPolicy for TunerPolicy {
                     self.cfg.seed,
                     f.state_index.wrapping_mul(REPLAN_STRIDE) + f.replan % REPLAN_STRIDE,
                 ),
-                current: None,
+                current: f.gains.map(|g| g.to_array()),
             });
             asked.push(i);
         }
         if !queries.is_empty() {
-            let (choices, _) = taco_tuner::search(
-                &mut self.predictor,
-                &self.bounds,
-                &queries,
-                &self.cfg.budget,
-            )?;
+            let choices = self.search(&queries)?;
             for (i, c) in asked.into_iter().zip(choices) {
                 out[i] = Some(Gains::from_array(c.gains));
             }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use taco_core::SearchBudget;
+use taco_core::{SearchBudget, SearchMode};
 use taco_dagger::{TunerPolicy, TunerPolicyConfig};
 use taco_sim::datagen::DatagenConfig;
 use taco_sim::dataset::{DatagenJob, Shard, read_config, run_datagen_with};
@@ -37,21 +37,33 @@ struct Cli {
     /// Probability of uniform gains instead of the tuner's at a replan.
     #[arg(long, default_value_t = 0.2)]
     explore: f64,
-    /// Search budget per replan: N uniform samples …
-    #[arg(long, default_value_t = SearchBudget::default().uniform_samples)]
-    uniform_samples: usize,
+    /// The search per replan: full, or proposal (the model's gain proposal refined on F̂;
+    /// what taco-server answers by default when the model ships one).
+    #[arg(long, default_value = "full", value_parser = parse_mode)]
+    mode: SearchMode,
+    /// λ of the model's horizon guard (default: its metadata's; 0 flies unguarded).
+    #[arg(long)]
+    guard_weight: Option<f64>,
+    /// Search budget per replan (default: the mode's server default): N uniform samples …
+    #[arg(long)]
+    uniform_samples: Option<usize>,
     /// … N_r perturbations per iteration …
-    #[arg(long, default_value_t = SearchBudget::default().perturbations)]
-    perturbations: usize,
+    #[arg(long)]
+    perturbations: Option<usize>,
     /// … refinement iterations.
-    #[arg(long, default_value_t = SearchBudget::default().iterations)]
-    iterations: usize,
+    #[arg(long)]
+    iterations: Option<usize>,
     /// Seed of the search's random streams.
     #[arg(long, default_value_t = 0)]
     search_seed: u64,
     /// Samples simulated at once.
     #[arg(long, default_value_t = 4096)]
     block: u64,
+}
+
+fn parse_mode(s: &str) -> Result<SearchMode, String> {
+    SearchMode::from_name(s)
+        .ok_or_else(|| format!("unknown mode `{s}` (one of {})", SearchMode::names()))
 }
 
 fn main() -> Result<()> {
@@ -62,15 +74,17 @@ fn main() -> Result<()> {
     };
     config.seed = cli.seed;
     config.closed_loop_fraction = cli.closed_loop_fraction;
+    let default = cli.mode.default_budget();
     let policy_cfg = TunerPolicyConfig {
         explore: cli.explore,
         budget: SearchBudget {
-            uniform_samples: cli.uniform_samples,
-            perturbations: cli.perturbations,
-            iterations: cli.iterations,
-            ..SearchBudget::default()
+            uniform_samples: cli.uniform_samples.unwrap_or(default.uniform_samples),
+            perturbations: cli.perturbations.unwrap_or(default.perturbations),
+            iterations: cli.iterations.unwrap_or(default.iterations),
+            ..default
         },
         seed: cli.search_seed,
+        guard_weight: cli.guard_weight,
     };
     let mut policy = TunerPolicy::load(&cli.model, policy_cfg)
         .with_context(|| format!("loading the policy model {}", cli.model.display()))?;

@@ -4,8 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
-use taco_core::SearchBudget;
+use taco_core::{SearchBudget, SearchMode};
 use taco_dagger::{TunerPolicy, TunerPolicyConfig};
+use taco_sim::datagen::GainPolicy;
 use taco_sim::datagen::{DatagenConfig, generate, generate_with};
 use taco_sim::dataset::{DatagenJob, Shard, run_datagen_with, sha256_file};
 
@@ -29,6 +30,7 @@ fn policy(explore: f64) -> TunerPolicy {
                 ..SearchBudget::default()
             },
             seed: 3,
+            guard_weight: None,
         },
     )
     .unwrap()
@@ -115,4 +117,94 @@ fn a_bad_model_or_setting_is_refused() {
     .err()
     .expect("bad explore");
     assert!(e.to_string().starts_with("explore:"), "{e}");
+}
+
+fn guarded() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../taco-model/tests/fixtures/tiny_guarded.json")
+}
+
+fn served(guard_weight: Option<f64>) -> TunerPolicy {
+    TunerPolicy::load(
+        &guarded(),
+        TunerPolicyConfig {
+            explore: 0.0,
+            budget: SearchMode::Proposal.default_budget(),
+            seed: 3,
+            guard_weight,
+        },
+    )
+    .unwrap()
+}
+
+/// The served search (proposal + horizon guard) flies the flights: deterministic, tiling, its
+/// states differ from the unguarded proposal search's and from the full search's, and the
+/// manifest records the mode and the guard.
+#[test]
+fn the_served_proposal_search_with_its_guard_flies_the_flights() {
+    let n = 24;
+    let all = generate_with(&cfg(), 0..n, &mut served(None)).unwrap();
+    assert_eq!(all, generate_with(&cfg(), 0..n, &mut served(None)).unwrap());
+    let mut p = served(None);
+    let a = generate_with(&cfg(), 0..13, &mut p).unwrap();
+    let b = generate_with(&cfg(), 13..n, &mut p).unwrap();
+    assert_eq!(&all.obs[..13], &a.obs[..]);
+    assert_eq!(&all.obs[13..], &b.obs[..]);
+    let unguarded = generate_with(&cfg(), 0..n, &mut served(Some(0.0))).unwrap();
+    assert_ne!(all.obs, unguarded.obs, "the guard changes the choices");
+    let full = generate_with(&cfg(), 0..n, &mut policy(0.0)).unwrap();
+    assert_ne!(all.obs, full.obs);
+    assert_eq!(all.gains, full.gains, "sample gains stay uniform");
+
+    let p = served(None).describe().unwrap();
+    assert_eq!(p["mode"], "proposal");
+    assert_eq!(p["guard"]["weight"], 1.0, "the fixture's metadata weight");
+    assert!(
+        p["guard"]["model"]
+            .as_str()
+            .unwrap()
+            .ends_with("tiny_full_guard.json")
+    );
+    assert!(p["proposal_sha256"].is_string());
+    let p = served(Some(0.0)).describe().unwrap();
+    assert!(p["guard"].is_null(), "λ = 0 loads no guard: {p}");
+}
+
+#[test]
+fn a_mode_the_policy_cannot_fly_is_refused() {
+    let cascade = TunerPolicy::load(
+        &guarded(),
+        TunerPolicyConfig {
+            budget: SearchMode::Cascade.default_budget(),
+            ..Default::default()
+        },
+    );
+    assert!(cascade.err().unwrap().to_string().contains("mode cascade"));
+    let no_proposal = TunerPolicy::load(
+        &fixture(),
+        TunerPolicyConfig {
+            budget: SearchMode::Proposal.default_budget(),
+            ..Default::default()
+        },
+    );
+    assert!(
+        no_proposal
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("names no proposal_model")
+    );
+    let bad_weight = TunerPolicy::load(
+        &guarded(),
+        TunerPolicyConfig {
+            guard_weight: Some(f64::NAN),
+            ..Default::default()
+        },
+    );
+    assert!(
+        bad_weight
+            .err()
+            .unwrap()
+            .to_string()
+            .starts_with("guard_weight:")
+    );
 }

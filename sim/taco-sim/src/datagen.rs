@@ -501,6 +501,9 @@ pub struct PolicyFlight<'a> {
     /// Trajectory time of the replan, s.
     pub t_s: f64,
     pub state: VehicleState,
+    /// The gains the flight flies up to this replan (`None` at take-off): a tuner's anchor,
+    /// as the gain-scheduling loop sends its vehicle's current gains.
+    pub gains: Option<Gains>,
     pub trajectory: &'a AnyTrajectory,
     /// The flight's own random stream (seeded by the dataset seed and `state_index`).
     pub rng: &'a mut ChaCha8Rng,
@@ -573,16 +576,19 @@ fn apply_closed_loop<P: GainPolicy>(
     let replan = |policy: &mut P,
                   flights: &mut [Flight],
                   states: &[VehicleState],
+                  flown: Option<&[Gains]>,
                   step: u64|
      -> Result<Vec<Gains>, SimError> {
         let mut views: Vec<PolicyFlight<'_>> = flights
             .iter_mut()
             .zip(states)
-            .map(|(f, st)| PolicyFlight {
+            .enumerate()
+            .map(|(i, (f, st))| PolicyFlight {
                 state_index: f.state_index,
                 replan: step / hold_steps,
                 t_s: step as f64 * cfg.dt_s,
                 state: *st,
+                gains: flown.map(|g| g[i]),
                 trajectory: &f.trajectory,
                 rng: &mut f.rng,
             })
@@ -622,11 +628,11 @@ fn apply_closed_loop<P: GainPolicy>(
     if flights.is_empty() {
         return Ok(());
     }
-    let initial = replan(policy, &mut flights, &starts, 0)?;
+    let mut flown = replan(policy, &mut flights, &starts, None, 0)?;
     let setups = flights
         .iter()
         .zip(starts)
-        .zip(initial)
+        .zip(flown.iter().copied())
         .map(|((f, state), gains)| VehicleSetup {
             state,
             gains,
@@ -667,10 +673,8 @@ fn apply_closed_loop<P: GainPolicy>(
         step = to;
         if step == boundary {
             let states: Vec<VehicleState> = (0..flights.len()).map(|f| sim.state(f)).collect();
-            for (f, g) in replan(policy, &mut flights, &states, step)?
-                .iter()
-                .enumerate()
-            {
+            flown = replan(policy, &mut flights, &states, Some(&flown), step)?;
+            for (f, g) in flown.iter().enumerate() {
                 sim.set_gains(f, g);
             }
         }
@@ -982,11 +986,19 @@ mod tests {
                 .map(|f| {
                     self.seen.push((f.state_index, f.replan));
                     assert!((f.t_s - f.replan as f64 * cfg.closed_loop_gain_hold_s).abs() < 1e-9);
-                    if f.replan > 0 && f.state_index % 2 == 1 {
-                        Gains::from_array(cfg.gain_bounds.map(|[_, hi]| hi))
-                    } else {
-                        Gains::NOMINAL
+                    let answer = |replan: u64| {
+                        if replan > 0 && f.state_index % 2 == 1 {
+                            Gains::from_array(cfg.gain_bounds.map(|[_, hi]| hi))
+                        } else {
+                            Gains::NOMINAL
+                        }
+                    };
+                    // The flight reports the gains of the previous replan (none at take-off).
+                    match f.replan {
+                        0 => assert_eq!(f.gains, None),
+                        r => assert_eq!(f.gains, Some(answer(r - 1)), "replan {r}"),
                     }
+                    answer(f.replan)
                 })
                 .collect())
         }
