@@ -36,6 +36,11 @@ pub struct EngineConfig {
     /// The horizon guard's weight λ (models whose metadata names a guard): `None` keeps the
     /// metadata's; 0 switches the guard off (it is then not evaluated).
     pub guard_weight: Option<f64>,
+    /// The seed of the search's random streams for requests that send none (OptimizeGains,
+    /// TuneStream, AdaptTrajectory's gain search): 0 unless set. Same seed and inputs → same
+    /// gains; another seed draws other candidates, which measures how much a closed-loop table
+    /// owes to the search's own randomness (docs/results.md).
+    pub default_seed: u64,
 }
 
 /// A validated OptimizeGains request: its search queries and resolved budget.
@@ -618,7 +623,8 @@ impl Engine {
     }
 
     /// Validates an OptimizeGains request and builds its search queries (vehicle `i` draws
-    /// from the RNG stream (seed, i)), without touching the predictor.
+    /// from the RNG stream (seed, i); without a seed, [`EngineConfig::default_seed`]), without
+    /// touching the predictor.
     pub fn prepare_optimize(&self, req: OptimizeRequest) -> Result<PreparedOptimize, ServerError> {
         let OptimizeRequest {
             vehicles,
@@ -684,7 +690,7 @@ impl Engine {
                 ));
             }
         }
-        let seed = seed.unwrap_or(0);
+        let seed = seed.unwrap_or(self.config.default_seed);
         let round_rows = vehicles.len() * per_round;
         let members = 1 + self.ensemble.len();
         let guarded = self.guard.is_some();
@@ -1581,6 +1587,20 @@ mod tests {
         let a = e.optimize(request(vec![query("a", 0.0)], None)).unwrap();
         let b = e.optimize(request(vec![query("a", 0.0)], Some(0))).unwrap();
         assert_eq!(a.choices, b.choices);
+        // A server whose default seed is 7 answers a seedless request as seed 7, not 0.
+        let mut seven = engine(
+            "tiny_full.json",
+            EngineConfig {
+                default_seed: 7,
+                ..small()
+            },
+        );
+        let c = seven
+            .optimize(request(vec![query("a", 0.0)], None))
+            .unwrap();
+        let d = e.optimize(request(vec![query("a", 0.0)], Some(7))).unwrap();
+        assert_eq!(c.choices, d.choices);
+        assert_ne!(c.choices[0].gains, a.choices[0].gains);
     }
 
     #[test]

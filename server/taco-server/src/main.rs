@@ -88,6 +88,10 @@ struct Args {
     /// whose metadata names a guard [default: the metadata's]; 0 switches the guard off.
     #[arg(long, env = "TACO_GUARD_WEIGHT")]
     guard_weight: Option<f64>,
+    /// Seed of the search's random streams for requests that send none (same seed and inputs
+    /// → same gains; another seed draws other candidates).
+    #[arg(long, env = "TACO_DEFAULT_SEED", default_value_t = 0)]
+    default_seed: u64,
     /// Requests queued or running at once; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACO_MAX_PENDING", default_value_t = ServeConfig::default().max_pending)]
     max_pending: usize,
@@ -401,6 +405,7 @@ fn main() -> ExitCode {
             selection: args.selection,
         },
         guard_weight: args.guard_weight,
+        default_seed: args.default_seed,
     };
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
