@@ -68,32 +68,21 @@ impl BatchPredictor for Chunked {
 }
 
 /// The model's gain proposal as the search's proposer (any number of rows per call).
-struct ChunkedProposer {
-    inner: Proposer,
-    max_batch: usize,
-}
+struct ChunkedProposer(Proposer);
 
 impl GainProposer for ChunkedProposer {
     type Error = ModelError;
 
     fn input_dim(&self) -> usize {
-        self.inner.input_dim()
+        self.0.input_dim()
     }
 
     fn heads(&self) -> usize {
-        self.inner.heads()
+        self.0.heads()
     }
 
     fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, ModelError> {
-        let d = self.inner.input_dim();
-        if rows <= self.max_batch || d == 0 {
-            return self.inner.propose(x, rows);
-        }
-        let mut out = Vec::with_capacity(rows * self.inner.heads());
-        for chunk in x.chunks(self.max_batch * d) {
-            out.extend(self.inner.propose(chunk, chunk.len() / d)?);
-        }
-        Ok(out)
+        self.0.propose_chunked(x, rows)
     }
 }
 
@@ -180,14 +169,8 @@ impl TunerPolicy {
                         json.display()
                     )));
                 };
-                let inner = Proposer::load_for(&path, &predictor, predictor.config())?;
-                Some((
-                    ChunkedProposer {
-                        max_batch: predictor.config().max_batch,
-                        inner,
-                    },
-                    hash(&path)?,
-                ))
+                let pi = Proposer::load_for(&path, &predictor, predictor.config())?;
+                Some((ChunkedProposer(pi), hash(&path)?))
             }
             SearchMode::Cascade => {
                 return Err(DaggerError::Unsupported(

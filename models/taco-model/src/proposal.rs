@@ -266,6 +266,20 @@ impl Proposer {
         self.metadata.input_dim
     }
 
+    /// [`propose`](Self::propose) for any number of rows: runs them in chunks of `max_batch`
+    /// (the rows' proposals do not depend on the chunking).
+    pub fn propose_chunked(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>> {
+        let d = self.input_dim();
+        if rows <= self.max_batch || d == 0 {
+            return self.propose(x, rows);
+        }
+        let mut out = Vec::with_capacity(rows * self.heads());
+        for chunk in x.chunks(self.max_batch * d) {
+            out.extend(self.propose(chunk, chunk.len() / d)?);
+        }
+        Ok(out)
+    }
+
     /// K gain vectors per row of `x` (rows × [`Self::input_dim`], row-major), row-major:
     /// row r's heads are entries r·K .. (r+1)·K. Refuses wrong lengths, non-finite inputs, more
     /// than `max_batch` rows and non-finite outputs.

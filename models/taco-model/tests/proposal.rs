@@ -90,6 +90,31 @@ fn tiny_proposal_matches_pytorch() {
     assert_eq!(one[..], all[3 * p.heads()..4 * p.heads()]);
 }
 
+/// More rows than `max_batch`: `propose` refuses them, `propose_chunked` runs them in chunks
+/// with the same proposals as one big batch.
+#[test]
+fn chunked_proposals_match_one_batch() {
+    let (predictor, mut whole) = load_pair(&common::fixture("tiny_cascade.json"));
+    let parity = read_parity(&common::fixture("tiny_proposal_parity.json"));
+    let path = predictor
+        .metadata()
+        .proposal_model_path(predictor.json_path())
+        .unwrap();
+    let small = taco_model::PredictorConfig {
+        max_batch: 3,
+        ..common::config()
+    };
+    let mut p = Proposer::load_for(&path, &predictor, &small).unwrap();
+    let n = parity.inputs.len();
+    assert!(n > 3, "the parity set has {n} rows");
+    let x = parity.inputs.concat();
+    assert!(p.propose(&x, n).is_err(), "more than max_batch rows");
+    assert_eq!(
+        p.propose_chunked(&x, n).unwrap(),
+        whole.propose(&x, n).unwrap()
+    );
+}
+
 #[test]
 fn shipped_proposal_matches_pytorch() {
     let dir = common::manifest_dir().join("..");

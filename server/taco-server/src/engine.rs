@@ -415,7 +415,7 @@ impl Engine {
                 p.metadata().predictor.onnx
             )
         });
-        let proposer = proposer.map(|p| ModelProposer::new(p, predictor.config().max_batch));
+        let proposer = proposer.map(ModelProposer::new);
         let flops = |p: &Predictor| p.metadata().flops_per_row().unwrap_or(0.0);
         let flops_per_row = (screen.as_ref().map_or(0.0, flops), flops(&predictor));
         let screen_name = screen.as_ref().map(|s| {

@@ -58,16 +58,15 @@ impl BatchPredictor for ModelPredictor {
 }
 
 /// Adapter: a loaded [`Proposer`] as the tuner's [`GainProposer`] (batches of any size, split
-/// into `max_batch` chunks).
+/// into `max_batch` chunks by [`Proposer::propose_chunked`]).
 #[derive(Debug)]
 pub struct ModelProposer {
     inner: Proposer,
-    max_batch: usize,
 }
 
 impl ModelProposer {
-    pub fn new(inner: Proposer, max_batch: usize) -> Self {
-        Self { inner, max_batch }
+    pub fn new(inner: Proposer) -> Self {
+        Self { inner }
     }
 
     pub fn proposer(&self) -> &Proposer {
@@ -87,15 +86,7 @@ impl GainProposer for ModelProposer {
     }
 
     fn propose(&mut self, x: &[f32], rows: usize) -> Result<Vec<[f32; NUM_GAINS]>, ModelError> {
-        let d = self.inner.input_dim();
-        if rows <= self.max_batch || d == 0 {
-            return self.inner.propose(x, rows);
-        }
-        let mut out = Vec::with_capacity(rows * self.inner.heads());
-        for chunk in x.chunks(self.max_batch * d) {
-            out.extend(self.inner.propose(chunk, chunk.len() / d)?);
-        }
-        Ok(out)
+        self.inner.propose_chunked(x, rows)
     }
 }
 
