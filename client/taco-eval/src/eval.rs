@@ -18,9 +18,10 @@
 //!
 //! Methods ([`crate::methods::METHODS`], the one table of them): `nominal`
 //! ([`Gains::NOMINAL`], no server), `oracle-static` and `oracle-adaptive` (gains optimised by
-//! CMA-ES on the true simulator, see [`crate::oracle`]), `full` and `notraj` (the
-//! gain-scheduling loop of `fly --server`, lockstep, against a `taco-server` with
-//! `models/full.json` resp. `models/notraj.json`), `mpc` (taco-mpc's nonlinear MPC). How each
+//! CMA-ES on the true simulator, see [`crate::oracle`]), `full`, `full-airframe` and
+//! `notraj` (the gain-scheduling loop of `fly --server`, lockstep, against a `taco-server` with
+//! `models/full.json`, `models/full_airframe.json` resp. `models/notraj.json`; `full-airframe`
+//! only when named), `mpc` (taco-mpc's nonlinear MPC). How each
 //! kind of method flies a test set is `fly_set` below. For reproducibility every reply is applied
 //! exactly `latency_ms` after its request on the simulated clock
 //! ([`GainLoop::with_modelled_latency`]), however long it really took; [`TimedTuner`] records

@@ -40,6 +40,8 @@ pub struct MethodSpec {
     /// Row title (the paper's).
     pub title: &'static str,
     pub flies: Flies,
+    /// Whether the default `--methods` list runs it (opt-in methods are named explicitly).
+    pub by_default: bool,
 }
 
 /// Every method, in the order of the default `--methods` list (and of the rows when all run).
@@ -48,16 +50,19 @@ pub const METHODS: &[MethodSpec] = &[
         name: "nominal",
         title: "Nominal",
         flies: Flies::Nominal,
+        by_default: true,
     },
     MethodSpec {
         name: "oracle-static",
         title: "Oracle (Static)",
         flies: Flies::OracleStatic,
+        by_default: true,
     },
     MethodSpec {
         name: "oracle-adaptive",
         title: "Oracle (Adaptive)",
         flies: Flies::OracleAdaptive,
+        by_default: true,
     },
     MethodSpec {
         name: "full",
@@ -66,6 +71,19 @@ pub const METHODS: &[MethodSpec] = &[
             model_file: "full.json",
             server_flag: "server-full",
         },
+        by_default: true,
+    },
+    // Issue 16's first check (the multi-airframe model within 10 % of the single-airframe one
+    // on the Crazyflie) in one run: `--airframe crazyflie --methods nominal,full,full-airframe`.
+    // On any other airframe `full` already runs on this model.
+    MethodSpec {
+        name: "full-airframe",
+        title: "TACO (Full, multi-airframe)",
+        flies: Flies::Tuner {
+            model_file: "full_airframe.json",
+            server_flag: "server-full-airframe",
+        },
+        by_default: false,
     },
     MethodSpec {
         name: "notraj",
@@ -74,11 +92,13 @@ pub const METHODS: &[MethodSpec] = &[
             model_file: "notraj.json",
             server_flag: "server-notraj",
         },
+        by_default: true,
     },
     MethodSpec {
         name: "mpc",
         title: "MPC",
         flies: Flies::Mpc,
+        by_default: true,
     },
 ];
 
@@ -104,10 +124,17 @@ impl Method {
         })
     }
 
-    /// The default `--methods`: every name, comma-separated.
+    /// The default `--methods`: every name run by default ([`MethodSpec::by_default`]), in
+    /// table order, comma-separated.
     pub fn default_list() -> &'static str {
         static LIST: OnceLock<String> = OnceLock::new();
-        LIST.get_or_init(|| Self::names().join(","))
+        LIST.get_or_init(|| {
+            Self::all()
+                .filter(|m| m.spec().by_default)
+                .map(Method::name)
+                .collect::<Vec<_>>()
+                .join(",")
+        })
     }
 
     fn names() -> Vec<&'static str> {
@@ -214,16 +241,24 @@ mod tests {
     }
 
     #[test]
-    fn default_list_is_every_method_in_table_order() {
+    fn default_list_is_every_default_method_in_table_order() {
         let parsed: Vec<Method> = Method::default_list()
             .split(',')
             .map(|s| s.parse().unwrap())
             .collect();
-        assert_eq!(parsed, Method::all().collect::<Vec<_>>());
+        assert_eq!(
+            parsed,
+            Method::all()
+                .filter(|m| m.spec().by_default)
+                .collect::<Vec<_>>()
+        );
         assert_eq!(
             Method::default_list(),
             "nominal,oracle-static,oracle-adaptive,full,notraj,mpc"
         );
+        // The opt-in method parses, and sorts between its neighbours of the table.
+        let fa = Method::parse("full-airframe").unwrap();
+        assert!(Method::parse("full").unwrap() < fa && fa < Method::parse("notraj").unwrap());
         // Ordering (a BTreeMap key) is the table's.
         let mut sorted = parsed.clone();
         sorted.sort();
@@ -236,7 +271,7 @@ mod tests {
             .filter(|m| m.model_file().is_some())
             .map(Method::name)
             .collect();
-        assert_eq!(with, ["full", "notraj"]);
+        assert_eq!(with, ["full", "full-airframe", "notraj"]);
         assert_eq!(
             Method::parse("full").unwrap().model_file(),
             Some("full.json")

@@ -164,6 +164,17 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains(FULL_AIRFRAME_MODEL), "{e}");
+        // `full-airframe` runs on the multi-airframe model on the Crazyflie too, beside `full`
+        // on the single-airframe one.
+        for (method, file) in [
+            ("full", "full.json"),
+            ("full-airframe", FULL_AIRFRAME_MODEL),
+        ] {
+            let e = serve_methods(&[m(method)], &BTreeMap::new(), false, Path::new("x"), false)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(&format!("x/{file}")), "{method}: {e}");
+        }
         let full = serve_full(Some("localhost:3"), false, Path::new("x")).unwrap();
         assert!(full.url.ends_with("localhost:3"), "{}", full.url);
     }

@@ -68,7 +68,8 @@ pub struct Table2Args {
     /// The vehicles' airframe (issue 16): a preset (crazyflie, crazyflie-rotorpy3,
     /// crazyflie-brushless, hummingbird), optionally with a payload in kg carried like the
     /// vehicle's mass (`crazyflie+0.012`). The oracles search on it, TACO (Full) sends it to a
-    /// server started on full_airframe.json (or the one given).
+    /// server started on full_airframe.json (or the one given); on the Crazyflie, TACO (Full)
+    /// runs on full.json and `--methods …,full-airframe` adds the multi-airframe model's row.
     #[arg(long)]
     airframe: Option<String>,
     /// TACO methods: write one SVG per flight (path, position error and gains over time) and
@@ -81,7 +82,8 @@ pub struct Table2Args {
 /// land, the gain loop's settings and whether a server may be remote.
 #[derive(clap::Args)]
 pub struct LockstepArgs {
-    /// Folder with the models (full.json, notraj.json) of the servers eval starts.
+    /// Folder with the models (full.json, full_airframe.json, notraj.json) of the servers eval
+    /// starts.
     #[arg(long, default_value = "models")]
     models_dir: PathBuf,
     /// Every reply is applied this long after its request (lockstep; multiple of 10 ms; the
