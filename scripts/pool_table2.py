@@ -5,7 +5,9 @@ Single flights decide a 50-trajectory Table II mean (a crash drops a flight, a n
 ~1 m), so settings are compared here over several seeds at once: per set, the summed mean
 error of TACO (Full) over the flights that both the candidate and the baseline survive,
 against the baseline's (paired), plus all crashes, crash* (TACO crashes, Nominal survives) and
-the flights, both alive, where TACO is worse than Nominal. Standard library only.
+the flights, both alive, where TACO is worse than Nominal, and the number of seeds on which the
+candidate's TACO crashes are ≤ the baseline's (issue 14's per-seed "no extra crashes").
+Standard library only; tests/taco-e2e/tests/pool_table2.rs runs it on synthetic folders.
 
     python3 scripts/pool_table2.py BASELINE CANDIDATE [CANDIDATE ...]
 
@@ -59,7 +61,14 @@ def pooled(base, cand):
                     b += ref[0]
         crashes += n_crash
         cells.append(f"{100 * (a / b - 1):+.1f} % ({n_crash})" if b > 0 else f"— ({n_crash})")
-    return cells, crashes, crash_star, worse
+    seeds_ok = sum(
+        tacos(d) <= tacos(r) for (d, _), (r, _) in zip(cand, base))
+    return cells, crashes, crash_star, worse, seeds_ok
+
+
+def tacos(rows):
+    """TACO (Full)'s crashes in one run."""
+    return sum(crashed for (method, _, _), (_, crashed) in rows.items() if method == "full")
 
 
 def main(argv):
@@ -71,11 +80,12 @@ def main(argv):
         if [s for _, s in r] != seeds:
             raise SystemExit(f"{arg}: seeds {[s for _, s in r]} differ from the baseline's {seeds}")
     print(f"seeds {seeds}; paired error against {argv[0].split(',')[0]} … (crashes)")
-    print("| run | " + " | ".join(SETS) + " | crashes | crash* | worse |")
-    print("|---" * (len(SETS) + 4) + "|")
+    print("| run | " + " | ".join(SETS) + " | crashes | crash* | worse | seeds ≤ base crashes |")
+    print("|---" * (len(SETS) + 5) + "|")
     for arg, r in zip(argv, runs):
-        cells, c, cs, w = pooled(runs[0], r)
-        print(f"| {arg.split(',')[0]} … | " + " | ".join(cells) + f" | {c} | {cs} | {w} |")
+        cells, c, cs, w, ok = pooled(runs[0], r)
+        print(f"| {arg.split(',')[0]} … | " + " | ".join(cells)
+              + f" | {c} | {cs} | {w} | {ok} of {len(seeds)} |")
 
 
 if __name__ == "__main__":
