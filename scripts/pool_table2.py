@@ -28,6 +28,10 @@ SETS = ["minsnap", "minsnap-hard", "minsnap-varying", "zigzag", "lissajous"]
 
 def load(folder):
     """{(method, set, trajectory): (mean_err_m, crashed)} and the run's seed."""
+    for name in ("results.json", "results.csv"):
+        if not os.path.isfile(os.path.join(folder, name)):
+            raise SystemExit(f"{folder}: no {name} (not a `taco-sim eval table2 --out` folder, "
+                             "or its run has not finished)")
     with open(os.path.join(folder, "results.json")) as f:
         seed = json.load(f)["config"]["seed"]
     rows = {}

@@ -127,5 +127,14 @@ fn pooled_line_matches_the_hand_count() {
         stderr.contains("differ from the baseline's [10, 11]"),
         "{stderr}"
     );
+    // A folder without results is named, not a traceback.
+    let missing = tmp.join("missing");
+    let out = pool(&[join(&base), join(&[cand[0].clone(), missing.clone()])]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.starts_with(&format!("{}: no results.json", missing.display())),
+        "{stderr}"
+    );
     std::fs::remove_dir_all(&tmp).unwrap();
 }
