@@ -6,24 +6,39 @@ use std::process::Command;
 
 const HEADER: &str = "method,set,trajectory,duration_s,mean_err_m,rms_err_m,max_err_m,crashed,requests,applied,misses,fallbacks";
 
-/// One table2 output folder: `results.json` with the seed, `results.csv` with the flights
-/// (method, MinSnap trajectory, mean error, crashed).
-fn run(dir: &Path, name: &str, seed: u64, flights: &[(&str, u32, f64, bool)]) -> PathBuf {
-    let d = dir.join(format!("{name}_s{seed}"));
-    std::fs::create_dir_all(&d).unwrap();
-    std::fs::write(
-        d.join("results.json"),
-        format!("{{\"config\": {{\"seed\": {seed}}}}}"),
-    )
-    .unwrap();
-    let mut csv = format!("{HEADER}\n");
-    for (method, t, err, crashed) in flights {
-        csv.push_str(&format!(
-            "{method},minsnap,{t},8.0,{err},{err},{err},{crashed},16,16,0,0\n"
-        ));
-    }
-    std::fs::write(d.join("results.csv"), csv).unwrap();
-    d
+/// A MinSnap flight: trajectory, mean error (m), crashed.
+type Flight = (u32, f64, bool);
+
+/// Nominal's flights on the two seeds of the test (10: three trajectories, 11: one); every run
+/// of a seed shares them.
+const SEEDS: [u64; 2] = [10, 11];
+const NOMINAL: [&[Flight]; 2] = [
+    &[(0, 0.3, false), (1, 0.1, false), (2, 0.5, false)],
+    &[(0, 0.2, false)],
+];
+
+/// One table2 output folder per seed of [`SEEDS`]: `results.json` with the seed, `results.csv`
+/// with Nominal's flights and TACO (Full)'s `full[i]`.
+fn runs(dir: &Path, name: &str, full: [&[Flight]; 2]) -> [PathBuf; 2] {
+    std::array::from_fn(|i| {
+        let seed = SEEDS[i];
+        let d = dir.join(format!("{name}_s{seed}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(
+            d.join("results.json"),
+            format!("{{\"config\": {{\"seed\": {seed}}}}}"),
+        )
+        .unwrap();
+        let mut csv = format!("{HEADER}\n");
+        let flights = NOMINAL[i].iter().map(|f| ("nominal", f));
+        for (method, (t, err, crashed)) in flights.chain(full[i].iter().map(|f| ("full", f))) {
+            csv.push_str(&format!(
+                "{method},minsnap,{t},8.0,{err},{err},{err},{crashed},16,16,0,0\n"
+            ));
+        }
+        std::fs::write(d.join("results.csv"), csv).unwrap();
+        d
+    })
 }
 
 fn pool(args: &[String]) -> std::process::Output {
@@ -48,53 +63,22 @@ fn pooled_line_matches_the_hand_count() {
     let _ = std::fs::remove_dir_all(&tmp);
     // Seed 10: the baseline crashes on trajectory 2; the candidate flies it, and is worse
     // than Nominal on trajectory 1. Seed 11: the candidate crashes where Nominal survives.
-    let nominal10 = [
-        ("nominal", 0, 0.3, false),
-        ("nominal", 1, 0.1, false),
-        ("nominal", 2, 0.5, false),
-    ];
-    let base = [
-        run(
-            &tmp,
-            "base",
-            10,
-            &[
-                nominal10[0],
-                nominal10[1],
-                nominal10[2],
-                ("full", 0, 0.10, false),
-                ("full", 1, 0.20, false),
-                ("full", 2, 9.0, true),
-            ],
-        ),
-        run(
-            &tmp,
-            "base",
-            11,
-            &[("nominal", 0, 0.2, false), ("full", 0, 0.1, false)],
-        ),
-    ];
-    let cand = [
-        run(
-            &tmp,
-            "cand",
-            10,
-            &[
-                nominal10[0],
-                nominal10[1],
-                nominal10[2],
-                ("full", 0, 0.05, false),
-                ("full", 1, 0.30, false),
-                ("full", 2, 0.40, false),
-            ],
-        ),
-        run(
-            &tmp,
-            "cand",
-            11,
-            &[("nominal", 0, 0.2, false), ("full", 0, 7.0, true)],
-        ),
-    ];
+    let base = runs(
+        &tmp,
+        "base",
+        [
+            &[(0, 0.10, false), (1, 0.20, false), (2, 9.0, true)],
+            &[(0, 0.1, false)],
+        ],
+    );
+    let cand = runs(
+        &tmp,
+        "cand",
+        [
+            &[(0, 0.05, false), (1, 0.30, false), (2, 0.40, false)],
+            &[(0, 7.0, true)],
+        ],
+    );
     let out = pool(&[join(&base), join(&cand)]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
