@@ -271,6 +271,9 @@ def dataset_info(ds: Dataset) -> dict:
            + (" --speed {}:{}".format(*cfg["speed_m_s"]) if cfg["speed_m_s"] != [0.5, 3.0] else "")
            + (f" --closed-loop-fraction {cfg['closed_loop_fraction']}"
               if cfg.get("closed_loop_fraction", 0) else "")
+           # a multi-airframe set: its mixture is the `airframes` block below (the command
+           # takes it as a file)
+           + (" --airframes AIRFRAMES.json" if cfg.get("airframes") else "")
            + f" --out {ds.path}")
     return {
         "path_hint": ds.path,
@@ -280,6 +283,7 @@ def dataset_info(ds: Dataset) -> dict:
         "checksum": ds.manifest["checksum"],
         "generator": ds.manifest.get("generator"),
         "generator_command": cmd,
+        **({"airframes": cfg["airframes"]} if cfg.get("airframes") else {}),
         **({"parts": ds.manifest["parts"]} if "parts" in ds.manifest else {}),
         **({"policy": ds.manifest["policy"]} if ds.manifest.get("policy") else {}),
     }
