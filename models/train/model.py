@@ -184,6 +184,39 @@ def expand_inputs(model: TacoMLP, x_train: np.ndarray, x_log_mask) -> TacoMLP:
     return out
 
 
+def widen_hidden(model: TacoMLP, hidden, seed: int = 0) -> TacoMLP:
+    """`model` with wider hidden layers (`hidden[i]` >= its widths, same depth) that predicts
+    what `model` does, up to float rounding: each new unit gets random incoming weights
+    (PyTorch's default initialisation of the layer it joins, drawn with `seed`) and zero
+    outgoing weights, so the new units are active but unused until training gives them weight.
+    The warm start of a wider predictor (the 0.5 M-parameter MLP underfits, docs/results.md)
+    from a trained one; the function-preserving growth of Net2Net (Chen et al. 2016) without
+    its symmetric copies."""
+    hidden = tuple(int(h) for h in hidden)
+    if len(hidden) != len(model.hidden) or any(h < o for h, o in zip(hidden, model.hidden)):
+        raise ValueError(f"widen_hidden: {list(hidden)} must be as deep as and no narrower "
+                         f"than {list(model.hidden)}")
+    b = {k: v.detach().numpy() for k, v in model.state_dict().items()}
+    torch.manual_seed(seed)
+    out = TacoMLP(b["x_mean"], b["x_std"], b["y_mean"], b["y_std"], b["log_mask"], b["shift"],
+                  b["y_cap"], b["c_min"], b["c_max"], hidden=hidden, n_out=model.n_out,
+                  x_log_mask=b.get("x_log_mask"))
+    sd = out.state_dict()
+    old_lin = [m for m in model.net if isinstance(m, nn.Linear)]
+    new_idx = [i for i, m in enumerate(out.net) if isinstance(m, nn.Linear)]
+    for layer, (old, i) in enumerate(zip(old_lin, new_idx)):
+        w, bias = sd[f"net.{i}.weight"].clone(), sd[f"net.{i}.bias"].clone()
+        n_o, n_i = old.weight.shape
+        w[:n_o, :n_i] = old.weight.detach()
+        bias[:n_o] = old.bias.detach()
+        w[:n_o, n_i:] = 0.0  # the old units ignore the previous layer's new units
+        if layer == len(old_lin) - 1:  # the output layer: the new units' outgoing weights
+            w[:, n_i:] = 0.0
+        sd[f"net.{i}.weight"], sd[f"net.{i}.bias"] = w, bias
+    out.load_state_dict(sd)
+    return out
+
+
 def widen_output_range(model: TacoMLP, c_lo: np.ndarray, c_hi: np.ndarray) -> None:
     """Widens the model's output clamp [c_min, c_max] (and the cap y_cap of its log outputs) to
     hold [c_lo, c_hi] as well; the transform's log mask and shifts stay."""

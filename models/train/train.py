@@ -30,6 +30,7 @@ trains exactly what the gain search uses: how J changes with the gains at one st
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -45,7 +46,7 @@ from . import export as E
 from . import metrics as M
 from .model import (HIDDEN, TARGET_TRANSFORMS, TacoMLP, TargetTransform, build_model,
                     expand_inputs, model_from_state_dict, restandardise_outputs,
-                    widen_output_range)
+                    widen_hidden, widen_output_range)
 
 
 def parse_args(argv=None):
@@ -99,6 +100,9 @@ def parse_args(argv=None):
     p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
     p.add_argument("--hidden", type=int, nargs="+", default=list(HIDDEN),
                    help="hidden layer widths (default: the predictor's)")
+    p.add_argument("--widen", type=int, nargs="+",
+                   help="with --init-from: grow the hidden layers to these widths, keeping the "
+                        "model's predictions (model.widen_hidden)")
     p.add_argument("--horizon-steps", type=int, default=D.HORIZON_STEPS,
                    help="the datasets' horizon H in control steps: 100 (1 s) for the predictor "
                         "F̂; longer for a horizon guard (models/README.md)")
@@ -373,15 +377,24 @@ def main(argv=None) -> dict:
 
     if args.resume and args.init_from:
         raise SystemExit("--resume and --init-from exclude each other")
+    if args.widen and not args.init_from:
+        raise SystemExit("--widen needs --init-from (a new model takes --hidden)")
     warm_start = None
+    init_airframe_box = None  # the airframes the warm start was trained on (full_airframe)
     if args.init_from:
         if args.init_from.endswith(".onnx"):  # an exported model: its exact tensors
             from .grad import onnx_initializers, taco_mlp_from_state
             model = taco_mlp_from_state(onnx_initializers(args.init_from))
-            init = {"steps": 0, "wall_time_s": 0.0}
+            init = {"steps": 0, "wall_time_s": 0.0,
+                    "airframe_bounds": exported_airframe_bounds(args.init_from)}
         else:
             init = torch.load(args.init_from, weights_only=False)
             model = model_from_state_dict(init["state_dict"])
+        init_airframe_box = init.get("airframe_bounds")
+        if args.model == "full_airframe" and model.d_in == train.x.shape[1] \
+                and init_airframe_box is None:
+            log(f"warning: {args.init_from} records no airframe box; the exported "
+                f"airframe_bounds cover this run's rows only")
         expanded = (args.model == "full_airframe"
                     and model.d_in == len(D.INPUT_LAYOUTS["full"]))
         if expanded:
@@ -397,6 +410,14 @@ def main(argv=None) -> dict:
             restandardise_outputs(model, wide(np.clip(
                 D.targets(train, wide.c_max.astype(np.float32)), wide.c_min, wide.c_max)))
             log(f"expanded {args.init_from}'s inputs to {model.d_in} (airframe, zero weights)")
+        widened_from = None
+        if args.widen:
+            widened_from = list(model.hidden)
+            try:
+                model = widen_hidden(model, args.widen, args.seed)
+            except ValueError as e:
+                raise SystemExit(f"--widen: {e}") from None
+            log(f"widened the hidden layers {widened_from} -> {list(model.hidden)}")
         if model.d_in != train.x.shape[1]:
             raise SystemExit(f"--init-from: the model has {model.d_in} inputs, the data "
                              f"{train.x.shape[1]}")
@@ -407,6 +428,7 @@ def main(argv=None) -> dict:
         warm_start = {"checkpoint": args.init_from, "previous_steps": init.get("steps", 0),
                       **({"expanded_inputs_from": len(D.INPUT_LAYOUTS["full"])}
                          if expanded else {}),
+                      **({"widened_from": widened_from} if widened_from else {}),
                       "previous_wall_time_s": init.get("wall_time_s", 0.0),
                       "previous_epochs": len(init.get("history", [])),
                       "previous_command": (init.get("args") or {}).get("data")}
@@ -423,6 +445,7 @@ def main(argv=None) -> dict:
         ckpt = torch.load(args.resume, weights_only=False)
         model.load_state_dict(ckpt["state_dict"])
         history = ckpt["history"]
+        init_airframe_box = ckpt.get("airframe_bounds")
         log(f"resumed {args.resume} after {len(history)} epochs")
         if ckpt.get("warm_start"):
             # A fine-tune: its provenance, and the training space of the model it started from
@@ -455,8 +478,11 @@ def main(argv=None) -> dict:
                 "steps": warm_start["previous_steps"]}
     wall_total = prev.get("wall_time_s", 0.0) + wall
     steps_total = prev.get("steps", 0) + steps
+    airframe_box = (union_box(init_airframe_box, rows_airframe_box(train))
+                    if args.model == "full_airframe" else None)
     torch.save({"state_dict": model.state_dict(), "history": history, "wall_time_s": wall_total,
-                "steps": steps_total, "args": vars(args), "warm_start": warm_start},
+                "steps": steps_total, "args": vars(args), "warm_start": warm_start,
+                "airframe_bounds": airframe_box},
                os.path.join(args.run_dir, "checkpoint.pt"))
 
     log("evaluating")
@@ -505,11 +531,35 @@ def main(argv=None) -> dict:
         + (f", rank Spearman mean {validation['ranking']['spearman_mean']:.4f}" if rank else ""))
 
     if args.out:
-        export(args, model, train, val, validation, training)
+        export(args, model, train, val, validation, training, airframe_box)
     return summary
 
 
-def export(args, model, train, val, validation, training) -> None:
+def rows_airframe_box(ds) -> list:
+    """The box [[lo, hi], …] of a multi-airframe dataset's airframe parameters."""
+    af = ds.x[:, len(D.INPUT_LAYOUTS["full"]):].astype(np.float64)
+    return np.stack([af.min(axis=0), af.max(axis=0)], axis=1).tolist()
+
+
+def union_box(a, b) -> list:
+    """The smallest box holding the boxes `a` (or None) and `b`."""
+    if a is None:
+        return b
+    if len(a) != len(b):
+        raise SystemExit(f"airframe boxes of {len(a)} and {len(b)} parameters")
+    return [[min(x[0], y[0]), max(x[1], y[1])] for x, y in zip(a, b)]
+
+
+def exported_airframe_bounds(onnx_path: str):
+    """The `airframe_bounds` of the metadata JSON beside an exported model (None without)."""
+    meta_path = os.path.splitext(onnx_path)[0] + ".json"
+    if not os.path.isfile(meta_path):
+        return None
+    with open(meta_path) as f:
+        return json.load(f).get("airframe_bounds")
+
+
+def export(args, model, train, val, validation, training, airframe_box=None) -> None:
     name = args.model
     stem = args.export_name or name
     onnx_name = f"{stem}.onnx"
@@ -546,10 +596,10 @@ def export(args, model, train, val, validation, training) -> None:
         "training": training,
     }
     if name == "full_airframe":
-        # The admissible airframes: the box of the training rows' airframe parameters.
-        af = train.x[:, len(D.INPUT_LAYOUTS["full"]):].astype(np.float64)
+        # The admissible airframes: the box of every row the model was trained on (this
+        # run's and, through the checkpoints, its warm starts').
         meta["airframe_names"] = D.AIRFRAME_NAMES
-        meta["airframe_bounds"] = np.stack([af.min(axis=0), af.max(axis=0)], axis=1).tolist()
+        meta["airframe_bounds"] = airframe_box or rows_airframe_box(train)
     assert len(meta["input_layout"]) == meta["input_dim"]
     E.write_json(os.path.join(args.out, f"{stem}.json"), meta)
     inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)

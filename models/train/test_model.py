@@ -1,0 +1,49 @@
+"""Tests of the training code that need PyTorch (not in CI, which has no PyTorch; run them in
+the training environment: `python -m pytest models/train/test_model.py`)."""
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from .model import TacoMLP, widen_hidden  # noqa: E402
+from .train import union_box  # noqa: E402
+
+
+def small_model(hidden=(16, 16, 8), d_in=5, seed=0) -> TacoMLP:
+    torch.manual_seed(seed)
+    n = 8
+    m = TacoMLP(np.zeros(d_in), np.ones(d_in), np.zeros(n), np.ones(n), np.ones(n, bool),
+                np.full(n, 1e-3), np.full(n, 5.0), np.zeros(n), np.full(n, 100.0),
+                hidden=hidden, n_out=n)
+    with torch.no_grad():  # weights away from PyTorch's init, as a trained model's are
+        for p in m.net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return m
+
+
+def test_widen_keeps_predictions_and_trains_the_new_units():
+    m = small_model()
+    x = torch.randn(64, 5)
+    wide = widen_hidden(m, (24, 20, 12), seed=3)
+    assert wide.hidden == (24, 20, 12)
+    # The new units only meet zero weights (equal up to the matmuls' summation order).
+    torch.testing.assert_close(wide(x), m(x), rtol=1e-6, atol=1e-6)
+    # The new units are active and their outgoing weights get gradient.
+    z = wide.normalized(x)
+    z.square().sum().backward()
+    assert wide.net[-1].weight.grad[:, 8:].abs().sum() > 0
+    assert wide.net[2].weight.grad[:16, 16:].abs().sum() > 0
+    assert wide.net[4].weight.grad[:8, 16:].abs().sum() > 0
+
+
+def test_widen_rejects_narrower_or_other_depth():
+    m = small_model()
+    with pytest.raises(ValueError):
+        widen_hidden(m, (8, 16, 8))
+    with pytest.raises(ValueError):
+        widen_hidden(m, (16, 16))
+
+
+def test_union_box():
+    assert union_box(None, [[0, 1]]) == [[0, 1]]
+    assert union_box([[0, 2], [5, 6]], [[1, 3], [4, 5]]) == [[0, 3], [4, 6]]
