@@ -100,6 +100,9 @@ def parse_args(argv=None):
     p.add_argument("--no-verify", action="store_true", help="skip the sha256 check of the data")
     p.add_argument("--hidden", type=int, nargs="+", default=list(HIDDEN),
                    help="hidden layer widths (default: the predictor's)")
+    p.add_argument("--parity-atol", type=float, default=E.PARITY_ATOL,
+                   help="the export's ONNX Runtime vs PyTorch parity tolerance (scaled, "
+                        "export.check_parity); the multi-airframe model's 96 inputs need 2e-5")
     p.add_argument("--widen", type=int, nargs="+",
                    help="with --init-from: grow the hidden layers to these widths, keeping the "
                         "model's predictions (model.widen_hidden)")
@@ -324,6 +327,9 @@ def plot_cost_scatter(pred_j, true_j, path, title, n=20000, seed=0):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if not (args.parity_atol > 0 and math.isfinite(args.parity_atol)):
+        raise SystemExit(f"--parity-atol must be positive, got {args.parity_atol}")
+    E.PARITY_ATOL = args.parity_atol
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     os.makedirs(args.run_dir, exist_ok=True)
