@@ -41,7 +41,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use taco_core::{FieldError, Gains};
+use taco_core::{FieldError, Gains, NUM_GAINS};
 use taco_sim::params::VehicleParams;
 use taco_sim::traj::{
     AnyTrajectory, Lissajous3D, MinSnap, MinSnapError, SamplerError, TrajError, Trajectory,
@@ -406,6 +406,10 @@ pub struct FlightResult {
     pub applied: u64,
     pub misses: u64,
     pub fallbacks: u64,
+    /// Oracle (Static): the gains it found for this trajectory and flew (kp xyz, kv xyz, kR,
+    /// kΩ); what a user asks after changing the vehicle ("which fixed gains now?").
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub static_gains: Option<[f64; NUM_GAINS]>,
 }
 
 impl FlightResult {
@@ -422,6 +426,7 @@ impl FlightResult {
             applied: s.replies,
             misses: s.misses(),
             fallbacks: s.fallbacks,
+            static_gains: None,
         }
     }
 }
@@ -574,16 +579,21 @@ impl Table2Run<'_> {
                 };
                 let best = oracle::static_gains(trajs, &self.params, &cfg_s)?;
                 spent.oracle_evals += best.iter().map(|o| o.evals as u64).sum::<u64>();
-                let out: Vec<VehicleReport> = trajs
+                let out: Vec<FlightResult> = trajs
                     .iter()
                     .zip(&best)
-                    .map(|(t, o)| {
+                    .enumerate()
+                    .map(|(i, (t, o))| {
                         let spec = self.spec(vec![t.clone()], o.gains);
-                        fly_with(&spec, |_, _| {}).vehicles.remove(0)
+                        let v = fly_with(&spec, |_, _| {}).vehicles.remove(0);
+                        FlightResult {
+                            static_gains: Some(o.gains.to_array()),
+                            ..FlightResult::of(&v, i)
+                        }
                     })
                     .collect();
                 self.progress.inc(trajs.len() as u64);
-                out
+                return Ok(out);
             }
             Flies::OracleAdaptive => {
                 let cfg_a = OracleConfig {
@@ -671,6 +681,7 @@ impl Table2Run<'_> {
                 applied: 0,
                 misses: 0,
                 fallbacks: 0,
+                static_gains: None,
             });
         }
         self.progress.inc(trajs.len() as u64);
@@ -1080,5 +1091,21 @@ mod tests {
         let json = serde_json::to_value(&t).unwrap();
         assert_eq!(json["config"]["methods"][1], "nominal");
         assert_eq!(json["cells"][0]["method"], "oracle-static");
+        // Oracle (Static) records the gains it flew, inside the search's bounds; others none.
+        let g = t.cells[0].flights[0]
+            .static_gains
+            .expect("oracle-static gains");
+        for (k, v) in g.iter().enumerate() {
+            let [lo, hi] = taco_core::TRAINING_GAIN_BOUNDS.0[k];
+            assert!((lo..=hi).contains(v), "gain {k}: {v} outside [{lo}, {hi}]");
+        }
+        assert_ne!(
+            g,
+            Gains::NOMINAL.to_array(),
+            "12 CMA-ES evaluations moved no gain"
+        );
+        assert_eq!(json["cells"][0]["flights"][0]["static_gains"][6], g[6]);
+        assert!(t.cells[1].flights[0].static_gains.is_none());
+        assert!(json["cells"][1]["flights"][0].get("static_gains").is_none());
     }
 }
