@@ -28,7 +28,9 @@ struct Cli {
     /// This run's part of the dataset, i/n.
     #[arg(long, default_value = "0/1", value_parser = Shard::parse)]
     shard: Shard,
-    /// A JSON datagen config (a manifest's `config`); defaults otherwise.
+    /// A JSON datagen config (a manifest's `config`); defaults otherwise. A config with
+    /// `airframes` flies sampled airframes, each run of samples with its own vehicle (for a
+    /// `full_airframe` model; `taco-sim datagen --airframes` writes such a manifest).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Fraction of sample states from the tuner's flights (the rest: perturbed states).

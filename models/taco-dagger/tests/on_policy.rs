@@ -208,3 +208,83 @@ fn a_mode_the_policy_cannot_fly_is_refused() {
             .starts_with("guard_weight:")
     );
 }
+
+/// The multi-airframe tuner flies sampled airframes (a config with `airframes`, as
+/// `taco-dagger --config` takes it): each run of `samples_per_airframe` is flown by the policy
+/// with that run's vehicle (the one `airframe.npy` records), deterministically and tiling
+/// across shards, and its states are the tuner's, not the random schedule's.
+#[test]
+fn the_multi_airframe_tuner_flies_sampled_airframes() {
+    /// The tuner policy, recording the airframe of every replan it answers.
+    struct Recording(TunerPolicy, Vec<[f64; taco_core::airframe::AIRFRAME_DIM]>);
+    impl GainPolicy for Recording {
+        type Error = taco_dagger::DaggerError;
+        fn choose(
+            &mut self,
+            cfg: &DatagenConfig,
+            flights: &mut [taco_sim::datagen::PolicyFlight<'_>],
+        ) -> Result<Vec<taco_core::Gains>, Self::Error> {
+            let a = cfg.vehicle.airframe().expect("an X-quadrotor airframe");
+            self.1.push(a.to_array());
+            self.0.choose(cfg, flights)
+        }
+    }
+    let load = || {
+        let json = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../taco-model/tests/fixtures/tiny_full_airframe.json");
+        Recording(
+            TunerPolicy::load(
+                &json,
+                TunerPolicyConfig {
+                    explore: 0.0,
+                    budget: SearchBudget {
+                        uniform_samples: 16,
+                        perturbations: 8,
+                        iterations: 1,
+                        ..SearchBudget::default()
+                    },
+                    seed: 3,
+                    guard_weight: None,
+                },
+            )
+            .unwrap(),
+            Vec::new(),
+        )
+    };
+    let mut sampling = taco_sim::airframes::AirframeSampling::default_mixture();
+    sampling.samples_per_airframe = 8;
+    let cfg = DatagenConfig {
+        airframes: Some(sampling),
+        ..cfg()
+    };
+    let n = 32;
+    let mut p = load();
+    let all = generate_with(&cfg, 0..n, &mut p).unwrap();
+    assert_eq!(all, generate_with(&cfg, 0..n, &mut load()).unwrap());
+    let mut q = load();
+    let a = generate_with(&cfg, 0..13, &mut q).unwrap();
+    let b = generate_with(&cfg, 13..n, &mut q).unwrap();
+    assert_eq!(&all.obs[..13], &a.obs[..]);
+    assert_eq!(&all.obs[13..], &b.obs[..]);
+    assert_eq!(&all.airframe[13..], &b.airframe[..]);
+    // The policy saw exactly the recorded airframes, and more than one of them.
+    let recorded: Vec<[f32; taco_core::airframe::AIRFRAME_DIM]> =
+        all.airframe.chunks(8).map(|run| run[0]).collect();
+    let seen: Vec<[f32; taco_core::airframe::AIRFRAME_DIM]> =
+        p.1.iter().map(|a| a.map(|v| v as f32)).collect();
+    for r in &recorded {
+        assert!(
+            seen.contains(r),
+            "run airframe {r:?} never reached the policy"
+        );
+    }
+    assert!(seen.iter().all(|s| recorded.contains(s)));
+    assert!(recorded.iter().any(|r| r != &recorded[0]));
+    let random = generate(&cfg, 0..n).unwrap();
+    assert_eq!(all.gains, random.gains, "sample gains stay uniform");
+    assert_eq!(all.airframe, random.airframe);
+    assert_ne!(
+        all.obs, random.obs,
+        "the tuner's states, not the random schedule's"
+    );
+}
