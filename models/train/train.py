@@ -565,7 +565,7 @@ def exported_airframe_bounds(onnx_path: str):
         return json.load(f).get("airframe_bounds")
 
 
-def export(args, model, train, val, validation, training, airframe_box=None) -> None:
+def export(args, model, train, val, validation, training, airframe_box) -> None:
     name = args.model
     stem = args.export_name or name
     onnx_name = f"{stem}.onnx"
@@ -605,7 +605,7 @@ def export(args, model, train, val, validation, training, airframe_box=None) -> 
         # The admissible airframes: the box of every row the model was trained on (this
         # run's and, through the checkpoints, its warm starts').
         meta["airframe_names"] = D.AIRFRAME_NAMES
-        meta["airframe_bounds"] = airframe_box or rows_airframe_box(train)
+        meta["airframe_bounds"] = airframe_box
     assert len(meta["input_layout"]) == meta["input_dim"]
     E.write_json(os.path.join(args.out, f"{stem}.json"), meta)
     inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)

@@ -15,12 +15,17 @@ fn fixture() -> PathBuf {
 }
 
 fn policy(explore: f64) -> TunerPolicy {
+    policy_of(&fixture(), explore)
+}
+
+/// The tuner policy of the model `json` with a small full search (16 + 8 rows, one round).
+fn policy_of(json: &Path, explore: f64) -> TunerPolicy {
     assert!(
         std::env::var_os("ORT_DYLIB_PATH").is_some(),
         "ORT_DYLIB_PATH is unset: run the tests with scripts/test"
     );
     TunerPolicy::load(
-        &fixture(),
+        json,
         TunerPolicyConfig {
             explore,
             budget: SearchBudget {
@@ -232,24 +237,7 @@ fn the_multi_airframe_tuner_flies_sampled_airframes() {
     let load = || {
         let json = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../taco-model/tests/fixtures/tiny_full_airframe.json");
-        Recording(
-            TunerPolicy::load(
-                &json,
-                TunerPolicyConfig {
-                    explore: 0.0,
-                    budget: SearchBudget {
-                        uniform_samples: 16,
-                        perturbations: 8,
-                        iterations: 1,
-                        ..SearchBudget::default()
-                    },
-                    seed: 3,
-                    guard_weight: None,
-                },
-            )
-            .unwrap(),
-            Vec::new(),
-        )
+        Recording(policy_of(&json, 0.0), Vec::new())
     };
     let mut sampling = taco_sim::airframes::AirframeSampling::default_mixture();
     sampling.samples_per_airframe = 8;
