@@ -95,6 +95,11 @@ def parse_args(argv=None):
                         "paper's 1 280-row random search on F̂ (0: skip)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--search-budget", nargs=3, metavar=("N_R", "ITERATIONS", "STD"),
+                   help="the proposal search's budget chosen for this π on closed-loop "
+                        "validation flights, written as the metadata's `search_budget` (the "
+                        "server's Proposal-mode default for its predictor; without it the "
+                        "server's 24 × 1, σ 0.1)")
     p.add_argument("--name", default="full_proposal", help="output file stem")
     p.add_argument("--out", help="export folder (the models folder)")
     p.add_argument("--run-dir", required=True)
@@ -276,6 +281,15 @@ def parity(net: ProposalNet, path: str, x: np.ndarray) -> float:
     return err
 
 
+def search_budget(arg) -> dict:
+    """`--search-budget N_R ITERATIONS STD` as the metadata's `search_budget` (taco-model
+    `ProposalBudget`, checked by the server like a request's budget)."""
+    n_r, iterations, std = int(arg[0]), int(arg[1]), float(arg[2])
+    if n_r < 0 or iterations < 0 or not 0 < std <= 1:
+        raise SystemExit(f"--search-budget: N_R, ITERATIONS >= 0 and STD in (0, 1], got {arg}")
+    return {"perturbations": n_r, "iterations": iterations, "perturbation_std": std}
+
+
 def write_model(net: ProposalNet, out: str, name: str, predictor_json: str,
                 fixture_rows: np.ndarray, extra: dict) -> tuple[str, float]:
     """Exports `net` as `<out>/<name>.onnx` with its metadata `<name>.json` (naming the
@@ -455,6 +469,7 @@ def main(argv=None) -> dict:
             "command": "python -m models.train.proposal " + shlex.join(sys.argv[1:]),
         },
         "compare": summary.get("compare"),
+        **({"search_budget": search_budget(args.search_budget)} if args.search_budget else {}),
     }
     onnx_out, err = write_model(net, args.out, args.name, args.predictor, fx_rows, extra)
     log(f"exported {onnx_out} (parity {err:.2g}) and {args.name}.json")

@@ -44,6 +44,9 @@ pub enum MetadataError {
     /// `airframe_names` or `airframe_bounds`.
     #[error("field `{field}`: {detail}")]
     Airframes { field: &'static str, detail: String },
+    /// A proposal's `search_budget` (its field named, e.g. `search_budget.iterations`).
+    #[error("field `search_budget.{field}`: {detail}")]
+    SearchBudget { field: String, detail: String },
 }
 
 impl MetadataError {
@@ -63,6 +66,7 @@ impl MetadataError {
             Self::Ensemble { .. } => "ensemble",
             Self::Guard { .. } => "guard",
             Self::Airframes { field, .. } => field,
+            Self::SearchBudget { .. } => "search_budget",
         }
     }
 }

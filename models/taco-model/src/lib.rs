@@ -57,4 +57,4 @@ pub use gradient::{CostGrad, CostGradient};
 pub use input::{Context, Gains, InputBatch, Lookahead, Obs, full_row, notraj_row};
 pub use metadata::{EnsembleSpec, GuardSpec, ModelMetadata, Role};
 pub use predictor::{Predictor, PredictorConfig};
-pub use proposal::{ProposalMetadata, Proposer};
+pub use proposal::{ProposalBudget, ProposalMetadata, Proposer};

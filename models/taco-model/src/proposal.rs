@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use ort::session::Session;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 use serde::{Deserialize, Serialize};
-use taco_core::{GAIN_NAMES, MEASURE_NAMES, ModelKind, NUM_GAINS};
+use taco_core::{GAIN_NAMES, MEASURE_NAMES, ModelKind, NUM_GAINS, SearchBudget};
 
 use crate::error::{InputError, MetadataError, ModelError, Result};
 use crate::metadata::{mismatch, read_json};
@@ -50,6 +50,37 @@ pub struct ProposalPredictor {
     pub onnx_sha256: String,
 }
 
+/// The proposal search's budget a proposal was chosen with on closed-loop validation flights
+/// (optional `search_budget`; issue 16): the server's Proposal-mode default for the predictor
+/// this proposal serves, unless the command line sets the fields. Without it the mode's
+/// [`SearchBudget::PROPOSAL`] applies.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProposalBudget {
+    /// N_r: Gaussian perturbations of the best candidate per iteration.
+    pub perturbations: usize,
+    pub iterations: usize,
+    /// σ as a fraction of each gain's bound width, (0, 1].
+    pub perturbation_std: f64,
+}
+
+impl ProposalBudget {
+    /// The whole Proposal-mode budget: [`SearchBudget::PROPOSAL`] with these fields.
+    pub fn budget(&self) -> SearchBudget {
+        let Self {
+            perturbations,
+            iterations,
+            perturbation_std,
+        } = *self;
+        SearchBudget {
+            perturbations,
+            iterations,
+            perturbation_std,
+            ..SearchBudget::PROPOSAL
+        }
+    }
+}
+
 /// The metadata file of a proposal model (`X_proposal.json`). Unknown keys are kept in `extra`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProposalMetadata {
@@ -68,6 +99,9 @@ pub struct ProposalMetadata {
     pub predictor: ProposalPredictor,
     /// FLOPs of one input row (all heads).
     pub flops_per_row: f64,
+    /// The Proposal-mode budget this proposal was chosen with ([`ProposalBudget`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub search_budget: Option<ProposalBudget>,
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
@@ -133,6 +167,14 @@ impl ProposalMetadata {
                 "a finite count",
                 self.flops_per_row,
             ));
+        }
+        if let Some(b) = self.search_budget {
+            b.budget()
+                .validate()
+                .map_err(|e| MetadataError::SearchBudget {
+                    field: e.field,
+                    detail: e.msg,
+                })?;
         }
         Ok(())
     }

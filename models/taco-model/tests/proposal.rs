@@ -1,6 +1,6 @@
 //! The gain proposal contract (taco-proposal/1, models/train/proposal.py): parity of the tiny
-//! fixture and of the shipped models/full_proposal with their PyTorch outputs, and refusal of
-//! proposals that do not fit their predictor.
+//! fixture and of the shipped models/full_proposal and models/full_airframe_proposal with their
+//! PyTorch outputs, and refusal of proposals that do not fit their predictor.
 
 use std::path::{Path, PathBuf};
 
@@ -115,27 +115,34 @@ fn chunked_proposals_match_one_batch() {
     );
 }
 
+/// The shipped proposals: the Full model's and the multi-airframe model's (issue 16), each named
+/// by its predictor's metadata and matching its PyTorch outputs inside the predictor's bounds.
 #[test]
-fn shipped_proposal_matches_pytorch() {
+fn shipped_proposals_match_pytorch() {
     let dir = common::manifest_dir().join("..");
-    let (predictor, mut p) = load_pair(&dir.join("full.json"));
-    assert_eq!(
-        predictor.metadata().proposal_model.as_deref(),
-        Some("full_proposal.json"),
-        "full.json names its proposal"
-    );
-    let parity = read_parity(&dir.join("fixtures/full_proposal_parity.json"));
-    let worst = check(
-        &mut p,
-        &parity,
-        &predictor.metadata().gain_bounds,
-        "shipped",
-    );
-    eprintln!(
-        "full_proposal: {} rows × {} heads, worst relative error {worst:.2e}",
-        parity.inputs.len(),
-        p.heads()
-    );
+    for (model, proposal) in [
+        ("full", "full_proposal"),
+        ("full_airframe", "full_airframe_proposal"),
+    ] {
+        let (predictor, mut p) = load_pair(&dir.join(format!("{model}.json")));
+        assert_eq!(
+            predictor.metadata().proposal_model.as_deref(),
+            Some(format!("{proposal}.json").as_str()),
+            "{model}.json names its proposal"
+        );
+        let parity = read_parity(&dir.join(format!("fixtures/{proposal}_parity.json")));
+        let worst = check(
+            &mut p,
+            &parity,
+            &predictor.metadata().gain_bounds,
+            &format!("shipped {proposal}"),
+        );
+        eprintln!(
+            "{proposal}: {} rows × {} heads, worst relative error {worst:.2e}",
+            parity.inputs.len(),
+            p.heads()
+        );
+    }
 }
 
 #[test]

@@ -3,7 +3,8 @@
 //! screening model (kind "full", named by full.json's `screen_model`), full_m1..3 the other
 //! members of its ensemble (named by full.json's `ensemble`), full_airframe the multi-airframe
 //! model (issue 16), full_guard the Full model's horizon guard (named by full.json's `guard`,
-//! loaded as [`Role::Guard`]: a 2 s horizon).
+//! loaded as [`Role::Guard`]: a 2 s horizon), full_airframe_guard the multi-airframe model's
+//! (named by full_airframe.json's `guard`).
 //!
 //! Until the trained models land, a missing model is reported and the test passes. A model
 //! that exists (json or onnx) must load and match its fixture, or the test fails.
@@ -18,6 +19,11 @@ mod common;
 
 const REQUIRE_SHIPPED: bool = true;
 
+/// The multi-airframe guard's parity tolerance: its 96 inputs (the airframe's log-scaled
+/// parameters among them) through a 2 s-horizon output range put ort and PyTorch float32 up to
+/// 1.2e-5 apart (scaled), so it was exported with `--parity-atol 2e-5` (models/README.md).
+const AIRFRAME_GUARD_PARITY_TOL: f64 = 2e-5;
+
 /// Checks every shipped model present in `dir`; returns how many were checked.
 fn check_shipped(dir: &Path, require: bool) -> usize {
     let mut checked = 0;
@@ -30,7 +36,13 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
         ("full_m3", "full", Role::Predictor),
         ("full_airframe", "full_airframe", Role::Predictor),
         ("full_guard", "full", Role::Guard),
+        ("full_airframe_guard", "full_airframe", Role::Guard),
     ] {
+        let tol = if name == "full_airframe_guard" {
+            AIRFRAME_GUARD_PARITY_TOL
+        } else {
+            common::PARITY_TOL
+        };
         let json = dir.join(format!("{name}.json"));
         let onnx = dir.join(format!("{name}.onnx"));
         let fixture = dir.join(format!("fixtures/{name}_parity.json"));
@@ -58,7 +70,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
             .unwrap_or_else(|e| panic!("loading {}: {e}", json.display()));
         assert_eq!(p.kind().name(), kind, "{}: metadata name", json.display());
         let parity = common::read_parity(&fixture);
-        let worst = common::check_parity(&mut p, &parity, &format!("shipped {name}"));
+        let worst = common::check_parity_within(&mut p, &parity, &format!("shipped {name}"), tol);
         eprintln!(
             "shipped {name}: {} rows, worst scaled error {worst:.2e}",
             parity.inputs.len()
@@ -71,7 +83,7 @@ fn check_shipped(dir: &Path, require: bool) -> usize {
 #[test]
 fn shipped_models_match_pytorch() {
     let n = check_shipped(&common::manifest_dir().join(".."), REQUIRE_SHIPPED);
-    eprintln!("shipped models checked: {n}/8");
+    eprintln!("shipped models checked: {n}/9");
     let full = common::load(&common::manifest_dir().join("../full.json"));
     assert_eq!(
         full.metadata().screen_model.as_deref(),
@@ -90,6 +102,12 @@ fn shipped_models_match_pytorch() {
         Some("full_guard.json"),
         "full.json names its horizon guard"
     );
+    let airframe = common::load(&common::manifest_dir().join("../full_airframe.json"));
+    assert_eq!(
+        airframe.metadata().guard.as_ref().map(|g| g.model.as_str()),
+        Some("full_airframe_guard.json"),
+        "full_airframe.json names its horizon guard"
+    );
 }
 
 /// A models/ look-alike built from the tiny fixtures, in a temp dir.
@@ -98,7 +116,8 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(dir.join("fixtures")).unwrap();
     // The screening model's and the guard's stand-in is tiny_full (the guard with
-    // tiny_full_guard's metadata: a 2 s horizon).
+    // tiny_full_guard's metadata: a 2 s horizon); the multi-airframe guard's is
+    // tiny_full_airframe with a 2 s horizon.
     for (name, src, meta_src) in [
         ("full", "full", "full"),
         ("notraj", "notraj", "notraj"),
@@ -108,6 +127,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
         ("full_m3", "full", "full"),
         ("full_airframe", "full_airframe", "full_airframe"),
         ("full_guard", "full", "full_guard"),
+        ("full_airframe_guard", "full_airframe", "full_airframe"),
     ] {
         std::fs::copy(
             common::fixture(&format!("tiny_{src}.onnx")),
@@ -119,6 +139,9 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
         };
         let mut meta = read(&format!("tiny_{meta_src}.json"));
         meta["onnx"] = json!(format!("{name}.onnx"));
+        if name == "full_airframe_guard" {
+            meta["horizon_steps"] = json!(200); // a guard's horizon (no tiny fixture of its own)
+        }
         std::fs::write(dir.join(format!("{name}.json")), meta.to_string()).unwrap();
         if with_fixture {
             let mut parity = read(&format!("tiny_{src}_parity.json"));
@@ -137,7 +160,7 @@ fn fake_models_dir(tag: &str, with_fixture: bool, perturb: f64) -> PathBuf {
 
 #[test]
 fn shipped_check_passes_on_a_complete_dir() {
-    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 8);
+    assert_eq!(check_shipped(&fake_models_dir("ok", true, 0.0), true), 9);
 }
 
 #[test]

@@ -121,6 +121,9 @@ pub struct Engine {
     bounds: GainBounds,
     default_weights: [f64; NUM_MEASURES],
     default_budget: SearchBudget,
+    /// The Proposal mode's budget for this model (its proposal's `search_budget`, else
+    /// [`SearchBudget::PROPOSAL`]): what a request naming that mode gets for unset fields.
+    proposal_budget: SearchBudget,
     config: EngineConfig,
     info: ModelInfo,
 }
@@ -415,6 +418,12 @@ impl Engine {
                 p.metadata().predictor.onnx
             )
         });
+        // The Proposal mode's budget for this model: its proposal's own `search_budget` (chosen
+        // with that proposal on validation flights, issue 16), else the mode's.
+        let proposal_budget = proposer
+            .as_ref()
+            .and_then(|p| p.metadata().search_budget)
+            .map_or(SearchBudget::PROPOSAL, |b| b.budget());
         let proposer = proposer.map(ModelProposer::new);
         let flops = |p: &Predictor| p.metadata().flops_per_row().unwrap_or(0.0);
         let flops_per_row = (screen.as_ref().map_or(0.0, flops), flops(&predictor));
@@ -442,7 +451,13 @@ impl Engine {
         } else {
             SearchMode::Full
         });
-        let default_budget = config.default_budget.resolve(&mode.default_budget());
+        let mode_default = move |m: SearchMode| match m {
+            SearchMode::Proposal => proposal_budget,
+            _ => m.default_budget(),
+        };
+        let default_budget = config
+            .default_budget
+            .resolve_with(&mode_default(mode), mode_default);
         let config_error = |FieldError { field, msg }| {
             if field == "budget" {
                 ServerError::invalid("config.default_budget", msg)
@@ -487,7 +502,7 @@ impl Engine {
             } else {
                 SearchBudget {
                     selection: default_budget.selection,
-                    ..m.default_budget()
+                    ..mode_default(m)
                 }
             }
         };
@@ -580,6 +595,7 @@ impl Engine {
             bounds,
             default_weights,
             default_budget,
+            proposal_budget,
             config,
             info,
         })
@@ -633,7 +649,11 @@ impl Engine {
         } = req;
         let limits = self.config.limits;
         limits.check_vehicles(vehicles.len())?;
-        let cfg = budget.resolve(&self.default_budget);
+        let proposal_budget = self.proposal_budget;
+        let cfg = budget.resolve_with(&self.default_budget, |m| match m {
+            SearchMode::Proposal => proposal_budget,
+            _ => m.default_budget(),
+        });
         cfg.validate()
             .map_err(|e| search_error(SearchError::InvalidArgument(e)))?;
         if cfg.mode == SearchMode::Cascade && self.screen.is_none() {
@@ -1564,6 +1584,102 @@ mod tests {
             matches!(&e, ServerError::InvalidArgument(f) if f.field == "config.default_budget.selection"),
             "{e:?}"
         );
+    }
+
+    /// A proposal's own `search_budget` (issue 16: the multi-airframe π's 24 × 2) is its
+    /// model's Proposal-mode default: the server's default when no mode is configured (the
+    /// command line's fields still override it), the budget GetModelInfo lists for the mode,
+    /// and what a request naming the proposal mode gets for its unset fields.
+    #[test]
+    fn a_proposal_names_its_own_search_budget() {
+        let dir = std::env::temp_dir().join(format!(
+            "taco-engine-proposal-budget-{}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in std::fs::read_dir(fixture("")).unwrap() {
+            let f = f.unwrap().path();
+            if f.is_file() {
+                std::fs::copy(&f, dir.join(f.file_name().unwrap())).unwrap();
+            }
+        }
+        let path = dir.join("tiny_proposal.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        v["search_budget"] =
+            serde_json::json!({"perturbations": 8, "iterations": 2, "perturbation_std": 0.2});
+        std::fs::write(&path, v.to_string()).unwrap();
+        let own = SearchBudget {
+            perturbations: 8,
+            iterations: 2,
+            perturbation_std: 0.2,
+            ..SearchBudget::PROPOSAL
+        };
+        let load = |default_budget| {
+            Engine::load(
+                dir.join("tiny_cascade.json"),
+                1,
+                EngineConfig {
+                    default_budget,
+                    ..EngineConfig::default()
+                },
+            )
+            .unwrap()
+        };
+        assert_eq!(load(BudgetRequest::default()).info().default_budget, own);
+        let one = BudgetRequest {
+            iterations: Some(1),
+            ..BudgetRequest::default()
+        };
+        assert_eq!(
+            load(one).info().default_budget,
+            SearchBudget {
+                iterations: 1,
+                ..own
+            }
+        );
+        let full = load(BudgetRequest {
+            mode: Some(SearchMode::Full),
+            ..BudgetRequest::default()
+        });
+        assert_eq!(full.info().default_budget, SearchBudget::default());
+        let listed = full
+            .info()
+            .search_modes
+            .iter()
+            .find(|m| m.mode == SearchMode::Proposal);
+        assert_eq!(listed.map(|m| m.default_budget), Some(own));
+        // A request naming the proposal mode, on this model and on the fixture without a
+        // `search_budget` (the mode's constant).
+        let proposal_budget_of = |e: &Engine| {
+            e.prepare_optimize(OptimizeRequest {
+                vehicles: vec![query("a", 0.0)],
+                budget: BudgetRequest {
+                    mode: Some(SearchMode::Proposal),
+                    ..BudgetRequest::default()
+                },
+                seed: None,
+            })
+            .unwrap()
+            .cfg
+        };
+        assert_eq!(proposal_budget_of(&full), own);
+        let plain = engine_with(
+            "tiny_cascade.json",
+            BudgetRequest {
+                mode: Some(SearchMode::Full),
+                ..BudgetRequest::default()
+            },
+        );
+        assert_eq!(proposal_budget_of(&plain), SearchBudget::PROPOSAL);
+        // An invalid one is refused when the model loads, naming the field.
+        v["search_budget"]["perturbation_std"] = serde_json::json!(0.0);
+        std::fs::write(&path, v.to_string()).unwrap();
+        let e = Engine::load(dir.join("tiny_cascade.json"), 1, EngineConfig::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("search_budget.perturbation_std"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

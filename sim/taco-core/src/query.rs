@@ -361,11 +361,21 @@ impl BudgetRequest {
     /// mode's [`SearchMode::default_budget`]. The selection rule, when unset, is `defaults`'
     /// whatever the mode.
     pub fn resolve(&self, defaults: &SearchBudget) -> SearchBudget {
+        self.resolve_with(defaults, SearchMode::default_budget)
+    }
+
+    /// [`Self::resolve`] with the other modes' budgets given by `mode_defaults` instead of
+    /// [`SearchMode::default_budget`] (a model whose proposal names its own budget, issue 16).
+    pub fn resolve_with(
+        &self,
+        defaults: &SearchBudget,
+        mode_defaults: impl Fn(SearchMode) -> SearchBudget,
+    ) -> SearchBudget {
         let mode = self.mode.unwrap_or(defaults.mode);
         let base = if mode == defaults.mode {
             *defaults
         } else {
-            mode.default_budget()
+            mode_defaults(mode)
         };
         SearchBudget {
             uniform_samples: self.uniform_samples.unwrap_or(base.uniform_samples),
@@ -449,6 +459,25 @@ mod tests {
         .resolve(&safe);
         assert_eq!(other.selection, Selection::Pessimistic);
         assert_eq!(other.perturbations, SearchBudget::PROPOSAL.perturbations);
+        // A model's own proposal budget replaces the mode's for the unset fields only.
+        let own_proposal = |m: SearchMode| match m {
+            SearchMode::Proposal => SearchBudget {
+                iterations: 2,
+                ..SearchBudget::PROPOSAL
+            },
+            _ => m.default_budget(),
+        };
+        let r = BudgetRequest {
+            mode: Some(SearchMode::Proposal),
+            perturbations: Some(8),
+            ..Default::default()
+        };
+        let b = r.resolve_with(&d, own_proposal);
+        assert_eq!((b.iterations, b.perturbations), (2, 8));
+        assert_eq!(
+            r.resolve_with(&d, SearchMode::default_budget),
+            r.resolve(&d)
+        );
         // … and a request can name its own.
         let own = BudgetRequest {
             selection: Some(Selection::Argmin),

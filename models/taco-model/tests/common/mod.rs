@@ -104,6 +104,12 @@ pub const PARITY_TOL: f64 = 1e-5;
 /// Runs the fixture's inputs through `p` and compares with its (PyTorch) outputs; returns the
 /// largest scaled error.
 pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
+    check_parity_within(p, parity, what, PARITY_TOL)
+}
+
+/// [`check_parity`] with the tolerance `tol` instead of [`PARITY_TOL`] (a model exported with
+/// a looser `--parity-atol`, which its test names).
+pub fn check_parity_within(p: &mut Predictor, parity: &Parity, what: &str, tol: f64) -> f64 {
     let d = p.input_dim();
     assert_eq!(parity.input_dim, d, "{what}: fixture input_dim");
     assert_eq!(
@@ -131,8 +137,8 @@ pub fn check_parity(p: &mut Predictor, parity: &Parity, what: &str) -> f64 {
         for (k, (g, w)) in got.iter().zip(want).enumerate() {
             let err = (f64::from(*g) - w).abs() / parity.scale(k, *w);
             assert!(
-                err <= PARITY_TOL,
-                "{what}: row {i}, output {k} ({}): ort {g} vs torch {w} (scaled error {err:.2e} > {PARITY_TOL:.0e})",
+                err <= tol,
+                "{what}: row {i}, output {k} ({}): ort {g} vs torch {w} (scaled error {err:.2e} > {tol:.0e})",
                 taco_core::MEASURE_NAMES[k]
             );
             worst = worst.max(err);
