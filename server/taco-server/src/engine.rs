@@ -128,6 +128,15 @@ pub struct Engine {
     info: ModelInfo,
 }
 
+/// A mode's budget for a model whose Proposal-mode budget is `proposal` (its proposal's
+/// `search_budget`, else [`SearchBudget::PROPOSAL`]); the other modes' are their constants.
+fn mode_budget(proposal: SearchBudget, mode: SearchMode) -> SearchBudget {
+    match mode {
+        SearchMode::Proposal => proposal,
+        _ => mode.default_budget(),
+    }
+}
+
 /// The model version: the training dataset's checksum when the metadata has one.
 fn model_version(meta: &taco_model::ModelMetadata) -> String {
     let s = |v: &serde_json::Value, k: &str| v.get(k).and_then(|v| v.as_str()).map(str::to_owned);
@@ -451,10 +460,7 @@ impl Engine {
         } else {
             SearchMode::Full
         });
-        let mode_default = move |m: SearchMode| match m {
-            SearchMode::Proposal => proposal_budget,
-            _ => m.default_budget(),
-        };
+        let mode_default = move |m| mode_budget(proposal_budget, m);
         let default_budget = config
             .default_budget
             .resolve_with(&mode_default(mode), mode_default);
@@ -649,10 +655,8 @@ impl Engine {
         } = req;
         let limits = self.config.limits;
         limits.check_vehicles(vehicles.len())?;
-        let proposal_budget = self.proposal_budget;
-        let cfg = budget.resolve_with(&self.default_budget, |m| match m {
-            SearchMode::Proposal => proposal_budget,
-            _ => m.default_budget(),
+        let cfg = budget.resolve_with(&self.default_budget, |m| {
+            mode_budget(self.proposal_budget, m)
         });
         cfg.validate()
             .map_err(|e| search_error(SearchError::InvalidArgument(e)))?;
