@@ -147,6 +147,24 @@ pub struct TunerPolicy {
     record: serde_json::Value,
 }
 
+/// The budget taco-server uses for `mode` on the model `json` when a request names only the
+/// mode: in Proposal mode the proposal's own `search_budget` (issue 16; the multi-airframe
+/// π's 0/24/2), else the mode's constant ([`SearchMode::default_budget`]). A model without a
+/// proposal gets the constant here and fails in [`TunerPolicy::load`].
+pub fn served_budget(json: &Path, mode: SearchMode) -> Result<SearchBudget, DaggerError> {
+    if mode != SearchMode::Proposal {
+        return Ok(mode.default_budget());
+    }
+    let meta = taco_model::ModelMetadata::from_file(json)?;
+    let Some(path) = meta.proposal_model_path(json) else {
+        return Ok(SearchBudget::PROPOSAL);
+    };
+    let proposal = taco_model::ProposalMetadata::from_file(&path)?;
+    Ok(proposal
+        .search_budget
+        .map_or(SearchBudget::PROPOSAL, |b| b.budget()))
+}
+
 impl TunerPolicy {
     /// The policy of the model `json` (its metadata; the ONNX file beside it, and the gain
     /// proposal and horizon guard it names).

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 use taco_core::{SearchBudget, SearchMode};
-use taco_dagger::{TunerPolicy, TunerPolicyConfig};
+use taco_dagger::{TunerPolicy, TunerPolicyConfig, served_budget};
 use taco_sim::datagen::DatagenConfig;
 use taco_sim::dataset::{DatagenJob, Shard, read_config, run_datagen_with};
 
@@ -46,7 +46,8 @@ struct Cli {
     /// λ of the model's horizon guard (default: its metadata's; 0 flies unguarded).
     #[arg(long)]
     guard_weight: Option<f64>,
-    /// Search budget per replan (default: the mode's server default): N uniform samples …
+    /// Search budget per replan (default: the server's for the mode on this model, a
+    /// proposal's own `search_budget` included): N uniform samples …
     #[arg(long)]
     uniform_samples: Option<usize>,
     /// … N_r perturbations per iteration …
@@ -76,7 +77,7 @@ fn main() -> Result<()> {
     };
     config.seed = cli.seed;
     config.closed_loop_fraction = cli.closed_loop_fraction;
-    let default = cli.mode.default_budget();
+    let default = served_budget(&cli.model, cli.mode)?;
     let policy_cfg = TunerPolicyConfig {
         explore: cli.explore,
         budget: SearchBudget {

@@ -276,3 +276,29 @@ fn the_multi_airframe_tuner_flies_sampled_airframes() {
         "the tuner's states, not the random schedule's"
     );
 }
+
+/// The on-policy flights search with the budget the server would use: the multi-airframe π's
+/// own `search_budget` (0/24/2) in Proposal mode, the mode's constant for the Crazyflie's π
+/// (which names none) and in Full mode (the shipped models).
+#[test]
+fn the_flights_search_with_the_served_budget() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let airframe = models.join("full_airframe.json");
+    let b = taco_dagger::served_budget(&airframe, SearchMode::Proposal).unwrap();
+    assert_eq!(
+        (b.uniform_samples, b.perturbations, b.iterations, b.mode),
+        (0, 24, 2, SearchMode::Proposal)
+    );
+    let full = models.join("full.json");
+    assert_eq!(
+        taco_dagger::served_budget(&full, SearchMode::Proposal).unwrap(),
+        SearchBudget::PROPOSAL
+    );
+    assert_eq!(
+        taco_dagger::served_budget(&airframe, SearchMode::Full).unwrap(),
+        SearchBudget::default()
+    );
+    assert!(
+        taco_dagger::served_budget(&models.join("missing.json"), SearchMode::Proposal).is_err()
+    );
+}
