@@ -159,10 +159,7 @@ pub fn served_budget(json: &Path, mode: SearchMode) -> Result<SearchBudget, Dagg
     let Some(path) = meta.proposal_model_path(json) else {
         return Ok(SearchBudget::PROPOSAL);
     };
-    let proposal = taco_model::ProposalMetadata::from_file(&path)?;
-    Ok(proposal
-        .search_budget
-        .map_or(SearchBudget::PROPOSAL, |b| b.budget()))
+    Ok(taco_model::ProposalMetadata::from_file(&path)?.budget())
 }
 
 impl TunerPolicy {

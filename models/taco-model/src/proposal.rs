@@ -112,6 +112,13 @@ impl ProposalMetadata {
         read_json(path.as_ref())
     }
 
+    /// The Proposal-mode budget of the predictor this proposal serves: its `search_budget`,
+    /// else [`SearchBudget::PROPOSAL`].
+    pub fn budget(&self) -> SearchBudget {
+        self.search_budget
+            .map_or(SearchBudget::PROPOSAL, |b| b.budget())
+    }
+
     /// Checks the format, tensor names, layout (for a predictor of `kind`), heads and gains.
     pub fn validate(&self, kind: ModelKind) -> std::result::Result<(), MetadataError> {
         if self.format != FORMAT {

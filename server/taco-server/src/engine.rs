@@ -431,8 +431,7 @@ impl Engine {
         // with that proposal on validation flights, issue 16), else the mode's.
         let proposal_budget = proposer
             .as_ref()
-            .and_then(|p| p.metadata().search_budget)
-            .map_or(SearchBudget::PROPOSAL, |b| b.budget());
+            .map_or(SearchBudget::PROPOSAL, |p| p.metadata().budget());
         let proposer = proposer.map(ModelProposer::new);
         let flops = |p: &Predictor| p.metadata().flops_per_row().unwrap_or(0.0);
         let flops_per_row = (screen.as_ref().map_or(0.0, flops), flops(&predictor));
