@@ -31,6 +31,15 @@ def predict(onnx_path: str, x: np.ndarray, batch: int = 65536) -> np.ndarray:
                            for i in range(0, len(x), batch)])
 
 
+def variant_of(meta: dict) -> str:
+    """The input layout (data.INPUT_LAYOUTS key) a model's metadata names by its `input_layout`:
+    a guard (`full_guard`, `full_airframe_guard`) has its predictor's layout under its own name."""
+    for variant, layout in D.INPUT_LAYOUTS.items():
+        if list(meta.get("input_layout", [])) == list(layout):
+            return variant
+    raise SystemExit(f"{meta.get('name')}: its input_layout is none of {list(D.INPUT_LAYOUTS)}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/full.json", help="model metadata JSON")
@@ -41,7 +50,8 @@ def main() -> None:
     args = p.parse_args()
     with open(args.model) as f:
         meta = json.load(f)
-    ds = D.load_dataset(args.data, meta["name"])
+    ds = D.load_dataset(args.data, variant_of(meta),
+                        horizon_steps=int(meta.get("horizon_steps", D.HORIZON_STEPS)))
     group = int(ds.manifest["config"].get("gains_per_state", 1))
     if group < 2:
         raise SystemExit(f"{args.data}: gains_per_state is {group}; a ranking set needs >= 2")

@@ -47,3 +47,19 @@ def test_widen_rejects_narrower_or_other_depth():
 def test_union_box():
     assert union_box(None, [[0, 1]]) == [[0, 1]]
     assert union_box([[0, 2], [5, 6]], [[1, 3], [4, 5]]) == [[0, 3], [4, 6]]
+
+
+def test_rank_onnx_reads_a_guard_by_its_layout():
+    # Regression: rank_onnx took the metadata's `name` as the input layout, so a guard
+    # (`full_airframe_guard`, 200-step horizon) could not be ranked on its own 2 s datasets.
+    import json
+    import os
+
+    from .rank_onnx import variant_of
+    here = os.path.join(os.path.dirname(__file__), "..")
+    for name, variant in [("full_guard", "full"), ("full_airframe_guard", "full_airframe"),
+                          ("full", "full"), ("notraj", "notraj")]:
+        with open(os.path.join(here, f"{name}.json")) as f:
+            assert variant_of(json.load(f)) == variant, name
+    with pytest.raises(SystemExit):
+        variant_of({"name": "x", "input_layout": ["kp_x"]})
