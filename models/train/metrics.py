@@ -105,3 +105,38 @@ def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
         # Share of states whose predicted-best candidate is in the true best 10 %.
         "top1_in_true_top10": float((top1 <= 0.1).mean()),
     }
+
+
+def selection_safety(pred: np.ndarray, guard_pred: np.ndarray | None, measures: np.ndarray,
+                     crashed: np.ndarray, group: int, w, lambdas) -> dict:
+    """How safe the search's choice rule argmin (Ĵ + λ·Ĵ_guard) is on a ranking set, per λ.
+
+    Closed-loop crash counts are Poisson-noisy (about ±7 for 50 crashes); this measures the
+    same failure offline on thousands of states: over the *mixed* states (some candidates
+    crash within the dataset's horizon, some survive), the share whose chosen candidate
+    crashes (`crash_pick`; `random` is the share a uniform choice would crash, the crashed
+    fraction of those states), and over the states whose choice survives, the median ratio of
+    its true J to the state's true best (`j_ratio_median`, the tracking price of the rule).
+    `guard_pred` None scores F̂ alone (every λ gives the same choice)."""
+    w = np.asarray(w, dtype=np.float64)
+    n = len(pred) // group
+    jf = (pred.astype(np.float64) @ w).reshape(n, group)
+    jg = None if guard_pred is None else (guard_pred.astype(np.float64) @ w).reshape(n, group)
+    cr = crashed.reshape(n, group).astype(bool)
+    jt = np.where(cr, np.inf, (measures.astype(np.float64) @ w).reshape(n, group))
+    mixed = cr.any(1) & ~cr.all(1)
+    alive = ~cr.all(1)
+    rows = np.arange(n)
+    out = {"states": int(n), "mixed_states": int(mixed.sum()),
+           "random": float(cr[mixed].mean()) if mixed.any() else float("nan"), "rules": {}}
+    for lam in lambdas:
+        score = jf if jg is None else jf + float(lam) * jg
+        # NaN scores never win (as in the server's search).
+        pick = np.nan_to_num(score, nan=np.inf).argmin(1)
+        crash_pick = cr[rows, pick]
+        ok = alive & ~crash_pick
+        out["rules"][str(lam)] = {
+            "crash_pick": float(crash_pick[mixed].mean()) if mixed.any() else float("nan"),
+            "j_ratio_median": float(np.median(jt[rows, pick][ok] / jt.min(1)[ok])),
+        }
+    return out

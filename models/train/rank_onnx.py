@@ -6,7 +6,13 @@ Needs numpy and onnxruntime only, not PyTorch, so it runs wherever the models ar
     python -m models.train.rank_onnx --model models/full.json --data /work/data/rank_onpolicy
 
 Prints the metrics of `metrics.ranking_metrics` as JSON (Spearman of predicted vs true
-J = wᵀc per state, where the predicted-best candidate ranks under the true J).
+J = wᵀc per state, where the predicted-best candidate ranks under the true J). With `--guard
+G.json` (a horizon guard, ranked on its own longer-horizon set) it adds the guard's ranking and
+`metrics.selection_safety`: how often the search's rule argmin (Ĵ + λ·Ĵ_guard) picks a
+candidate that crashes within the horizon, per λ:
+
+    python -m models.train.rank_onnx --model models/full_airframe.json \
+        --guard models/full_airframe_guard.json --data /work/data/gd/op_hb_val_s0
 """
 from __future__ import annotations
 
@@ -47,11 +53,24 @@ def main() -> None:
     p.add_argument("--ensemble", action="store_true",
                    help="also rank by every member of the model's `ensemble` and by the members' "
                         "mean prediction (J = wᵀc is linear, so the mean of the members' J)")
+    p.add_argument("--guard", help="a horizon guard's metadata JSON (the model's inputs): also "
+                   "report metrics.selection_safety of argmin (Ĵ + λ·Ĵ_guard) for --lambdas")
+    p.add_argument("--lambdas", type=float, nargs="+", default=[0.0, 0.3, 0.6, 1.0],
+                   help="guard weights λ for --guard")
     args = p.parse_args()
     with open(args.model) as f:
         meta = json.load(f)
+    # The dataset's horizon is the model's, or with --guard the guard's (a 1 s F̂ scored on
+    # the guard's 2 s rows: does its choice survive the longer horizon?).
+    gmeta = None
+    if args.guard:
+        with open(args.guard) as f:
+            gmeta = json.load(f)
+        if variant_of(gmeta) != variant_of(meta):
+            raise SystemExit(f"{args.guard}: its input layout differs from {args.model}'s")
+    horizon = gmeta or meta
     ds = D.load_dataset(args.data, variant_of(meta),
-                        horizon_steps=int(meta.get("horizon_steps", D.HORIZON_STEPS)))
+                        horizon_steps=int(horizon.get("horizon_steps", D.HORIZON_STEPS)))
     group = int(ds.manifest["config"].get("gains_per_state", 1))
     if group < 2:
         raise SystemExit(f"{args.data}: gains_per_state is {group}; a ranking set needs >= 2")
@@ -72,6 +91,12 @@ def main() -> None:
             out["members"][m] = M.ranking_metrics(preds[-1], ds.measures, ds.crashed, group, w)
         out["ensemble_mean"] = M.ranking_metrics(np.mean(preds, axis=0), ds.measures,
                                                  ds.crashed, group, w)
+    if gmeta is not None:
+        gpred = predict(os.path.join(os.path.dirname(args.guard), gmeta["onnx"]), ds.x)
+        out["guard"] = args.guard
+        out["guard_ranking"] = M.ranking_metrics(gpred, ds.measures, ds.crashed, group, w)
+        out["selection_safety"] = M.selection_safety(pred, gpred, ds.measures, ds.crashed,
+                                                     group, w, args.lambdas)
     out["model"] = args.model
     out["data"] = args.data
     out["policy"] = ds.manifest.get("policy")

@@ -63,3 +63,22 @@ def test_rank_onnx_reads_a_guard_by_its_layout():
             assert variant_of(json.load(f)) == variant, name
     with pytest.raises(SystemExit):
         variant_of({"name": "x", "input_layout": ["kp_x"]})
+
+
+def test_selection_safety_counts_crashing_choices_on_mixed_states():
+    from .metrics import selection_safety
+    w = [1.0] + [0.0] * 7
+    meas = np.zeros((8, 8))
+    # state 0: candidates 0..3, candidate 0 crashes; state 1: none crashes
+    meas[:, 0] = [0.0, 2.0, 3.0, 4.0, 1.0, 2.0, 3.0, 4.0]
+    crashed = np.array([1, 0, 0, 0, 0, 0, 0, 0], bool)
+    pred = np.zeros((8, 8))
+    pred[:, 0] = [0.1, 0.5, 0.6, 0.7, 0.4, 0.3, 0.2, 0.1]  # F̂ picks the crash, then the worst
+    guard = np.zeros((8, 8))
+    guard[:, 0] = [9.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # the guard sees the crash
+    out = selection_safety(pred, guard, meas, crashed, 4, w, [0.0, 1.0])
+    assert out["mixed_states"] == 1 and out["random"] == 0.25
+    assert out["rules"]["0.0"]["crash_pick"] == 1.0
+    assert out["rules"]["1.0"]["crash_pick"] == 0.0
+    # λ = 1: state 0 picks candidate 1 (J 2, best survivor 2), state 1 candidate 3 (J 4 of 1)
+    assert out["rules"]["1.0"]["j_ratio_median"] == pytest.approx(2.5)
