@@ -56,6 +56,14 @@ INPUT_LAYOUTS = {
 }
 
 
+def variant_of(meta: dict) -> str | None:
+    """The INPUT_LAYOUTS key whose layout a model's metadata lists as its `input_layout`, or
+    None. A guard (`full_guard`, `full_airframe_guard`) or an ensemble member has its
+    predictor's layout under its own `name`, so the layout, not the name, says which it is."""
+    layout = list(meta.get("input_layout", []))
+    return next((v for v, names in INPUT_LAYOUTS.items() if names == layout), None)
+
+
 def input_log_mask(variant: str) -> list[bool] | None:
     """Which inputs of `variant` the model takes the log of (None: none)."""
     if variant != "full_airframe":

@@ -68,6 +68,18 @@ def cost_metrics(pred: np.ndarray, true: np.ndarray, baseline: np.ndarray, w) ->
     }
 
 
+def per_state_costs(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray, group: int,
+                    w) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """[states, group] arrays of a ranking set (consecutive blocks of `group` candidates):
+    predicted J = wᵀĉ, true J = wᵀc with crashed candidates at +inf, and the crash flags."""
+    w = np.asarray(w, dtype=np.float64)
+    n = len(pred) // group
+    cr = crashed.reshape(n, group).astype(bool)
+    jp = (pred.astype(np.float64) @ w).reshape(n, group)
+    jt = np.where(cr, np.inf, (measures.astype(np.float64) @ w).reshape(n, group))
+    return jp, jt, cr
+
+
 def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
                     group: int, w) -> dict:
     """Per-state ranking quality on a ranking set (consecutive blocks of `group` candidates).
@@ -79,11 +91,8 @@ def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
     (`top1_true_percentile`: 0 = it is the true best, 1 = the true worst), which is what a
     gain search that picks argmin Ĵ experiences.
     """
-    w = np.asarray(w, dtype=np.float64)
-    n = len(pred) // group
-    jp = (pred.astype(np.float64) @ w).reshape(n, group)
-    jt = (measures.astype(np.float64) @ w).reshape(n, group)
-    jt = np.where(crashed.reshape(n, group), np.inf, jt)
+    jp, jt, _ = per_state_costs(pred, measures, crashed, group, w)
+    n = len(jp)
     rho, top1 = [], []
     for s in range(n):
         r = spearman(jp[s], jt[s])
@@ -107,32 +116,28 @@ def ranking_metrics(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray,
     }
 
 
-def selection_safety(pred: np.ndarray, guard_pred: np.ndarray | None, measures: np.ndarray,
+def selection_safety(pred: np.ndarray, guard_pred: np.ndarray, measures: np.ndarray,
                      crashed: np.ndarray, group: int, w, lambdas) -> dict:
-    """How safe the search's choice rule argmin (Ĵ + λ·Ĵ_guard) is on a ranking set, per λ.
+    """How safe the search's choice rule argmin (Ĵ + λ·Ĵ_guard) is on a ranking set, per λ
+    (λ = 0: F̂ alone).
 
     Closed-loop crash counts are Poisson-noisy (about ±7 for 50 crashes); this measures the
     same failure offline on thousands of states: over the *mixed* states (some candidates
     crash within the dataset's horizon, some survive), the share whose chosen candidate
     crashes (`crash_pick`; `random` is the share a uniform choice would crash, the crashed
     fraction of those states), and over the states whose choice survives, the median ratio of
-    its true J to the state's true best (`j_ratio_median`, the tracking price of the rule).
-    `guard_pred` None scores F̂ alone (every λ gives the same choice)."""
-    w = np.asarray(w, dtype=np.float64)
-    n = len(pred) // group
-    jf = (pred.astype(np.float64) @ w).reshape(n, group)
-    jg = None if guard_pred is None else (guard_pred.astype(np.float64) @ w).reshape(n, group)
-    cr = crashed.reshape(n, group).astype(bool)
-    jt = np.where(cr, np.inf, (measures.astype(np.float64) @ w).reshape(n, group))
+    its true J to the state's true best (`j_ratio_median`, the tracking price of the rule)."""
+    jf, jt, cr = per_state_costs(pred, measures, crashed, group, w)
+    jg, _, _ = per_state_costs(guard_pred, measures, crashed, group, w)
+    n = len(jf)
     mixed = cr.any(1) & ~cr.all(1)
     alive = ~cr.all(1)
     rows = np.arange(n)
     out = {"states": int(n), "mixed_states": int(mixed.sum()),
            "random": float(cr[mixed].mean()) if mixed.any() else float("nan"), "rules": {}}
     for lam in lambdas:
-        score = jf if jg is None else jf + float(lam) * jg
         # NaN scores never win (as in the server's search).
-        pick = np.nan_to_num(score, nan=np.inf).argmin(1)
+        pick = np.nan_to_num(jf + float(lam) * jg, nan=np.inf).argmin(1)
         crash_pick = cr[rows, pick]
         ok = alive & ~crash_pick
         out["rules"][str(lam)] = {

@@ -347,12 +347,10 @@ def main(argv=None) -> dict:
     bounds = np.asarray(pmeta["gain_bounds"], dtype=np.float32)
     lo, hi = torch.from_numpy(bounds[:, 0].copy()), torch.from_numpy(bounds[:, 1].copy())
     w0 = np.asarray(pmeta["default_cost_weights"], dtype=np.float32)
-    ctx_layout = pmeta["input_layout"][8:]
-    variant = next((v for v in ("full", "full_airframe")
-                    if D.INPUT_LAYOUTS[v][len(D.GAIN_NAMES):] == ctx_layout), None)
-    if variant is None:
+    variant = D.variant_of(pmeta)
+    if variant not in ("full", "full_airframe"):
         raise SystemExit(f"{args.predictor}: not a Full or FullAirframe model (its context is "
-                         f"{ctx_layout[:3]}…)")
+                         f"{pmeta['input_layout'][8:11]}…)")
 
     ctx = load_states(args.states, args.states_limit, variant)
     n = len(ctx)

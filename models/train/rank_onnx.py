@@ -38,12 +38,11 @@ def predict(onnx_path: str, x: np.ndarray, batch: int = 65536) -> np.ndarray:
 
 
 def variant_of(meta: dict) -> str:
-    """The input layout (data.INPUT_LAYOUTS key) a model's metadata names by its `input_layout`:
-    a guard (`full_guard`, `full_airframe_guard`) has its predictor's layout under its own name."""
-    for variant, layout in D.INPUT_LAYOUTS.items():
-        if list(meta.get("input_layout", [])) == list(layout):
-            return variant
-    raise SystemExit(f"{meta.get('name')}: its input_layout is none of {list(D.INPUT_LAYOUTS)}")
+    """data.variant_of, or an error naming the model."""
+    variant = D.variant_of(meta)
+    if variant is None:
+        raise SystemExit(f"{meta.get('name')}: its input_layout is none of {list(D.INPUT_LAYOUTS)}")
+    return variant
 
 
 def main() -> None:

@@ -55,14 +55,16 @@ def test_rank_onnx_reads_a_guard_by_its_layout():
     import json
     import os
 
-    from .rank_onnx import variant_of
+    from .data import variant_of
     here = os.path.join(os.path.dirname(__file__), "..")
     for name, variant in [("full_guard", "full"), ("full_airframe_guard", "full_airframe"),
                           ("full", "full"), ("notraj", "notraj")]:
         with open(os.path.join(here, f"{name}.json")) as f:
             assert variant_of(json.load(f)) == variant, name
+    assert variant_of({"name": "x", "input_layout": ["kp_x"]}) is None
+    from .rank_onnx import variant_of as named
     with pytest.raises(SystemExit):
-        variant_of({"name": "x", "input_layout": ["kp_x"]})
+        named({"name": "x", "input_layout": ["kp_x"]})
 
 
 def test_selection_safety_counts_crashing_choices_on_mixed_states():
