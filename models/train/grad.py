@@ -79,6 +79,9 @@ class CostGrad(nn.Module):
     def forward(self, x: torch.Tensor, w: torch.Tensor):
         m = self.model
         # Forward: the same op sequence as TacoMLP.forward (c bit-identical in torch).
+        signs = m.canonical_signs(x) if m.canonical else None
+        if signs is not None:  # the canonical mirror image (TacoMLP.make_canonical)
+            x = x * signs
         h = (x - m.x_mean) / m.x_std
         masks = []
         for lin in self.hidden:
@@ -97,7 +100,8 @@ class CostGrad(nn.Module):
         g = (w * inside * dc_dy * m.y_std) @ self.head.weight          # [B, H_last]
         for lin, mask in zip(reversed(self.hidden), reversed(masks)):
             g = (g * mask) @ lin.weight
-        return c, cost, g / m.x_std
+        g = g / m.x_std
+        return c, cost, (g * signs if signs is not None else g)
 
 
 def onnx_initializers(path: str) -> dict[str, np.ndarray]:
@@ -121,7 +125,7 @@ def taco_mlp_from_state(state: dict) -> TacoMLP:
     hidden = [arr[f"net.{i}.weight"].shape[0] for i in lin[:-1]]
     n_out = arr[f"net.{lin[-1]}.weight"].shape[0]
     model = TacoMLP(*(arr[k] for k in BUFFERS), hidden=hidden, n_out=n_out,
-                    x_log_mask=arr.get("x_log_mask"))
+                    x_log_mask=arr.get("x_log_mask"), canonical="canon_a" in arr)
     sd = model.state_dict()
     if set(sd) != set(arr):
         raise KeyError(f"tensor names {sorted(arr)} do not match TacoMLP's {sorted(sd)}")

@@ -89,12 +89,26 @@ def log_inputs(x: np.ndarray, x_log_mask) -> np.ndarray:
     return x
 
 
+#: The input columns of the first 81 inputs of `full` and `full_airframe`
+#: (data.INPUT_LAYOUTS: 8 gains, v, q (x, y, z, w), ω, then τ̄ k-major) that change sign under
+#: the mirror x → −x (`a`) and under the mirror y → −y (`b`); a column in both changes sign
+#: under either. Gains and measures (per-axis absolute errors and norms) do not change.
+def _mirror_columns(d_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    a, b = np.zeros(d_in), np.zeros(d_in)
+    a[[8, 12, 13, 16, 17]] = 1.0      # vx; qy, qz; ωy, ωz
+    b[[9, 11, 13, 15, 17]] = 1.0      # vy; qx, qz; ωx, ωz
+    tau_x, tau_y = np.zeros(d_in), np.zeros(d_in)
+    tau_x[18:81:3] = 1.0
+    tau_y[19:81:3] = 1.0
+    return a + tau_x, b + tau_y, tau_x, tau_y
+
+
 class TacoMLP(nn.Module):
     """MLP with ReLU hidden layers; raw x in, physical c out. With `x_log_mask`, the masked
     inputs enter as their log (before the standardisation, whose statistics are of the log)."""
 
     def __init__(self, x_mean, x_std, y_mean, y_std, log_mask, shift, y_cap, c_min, c_max,
-                 hidden=HIDDEN, n_out: int = 8, x_log_mask=None):
+                 hidden=HIDDEN, n_out: int = 8, x_log_mask=None, canonical: bool = False):
         super().__init__()
         d_in = len(x_mean)
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
@@ -119,9 +133,48 @@ class TacoMLP(nn.Module):
         layers.append(nn.Linear(d, n_out))
         self.net = nn.Sequential(*layers)
         self.d_in, self.n_out, self.hidden = d_in, n_out, tuple(hidden)
+        self.canonical = False
+        if canonical:
+            self.make_canonical()
+
+    def make_canonical(self) -> None:
+        """Maps every input to its canonical mirror image before the network sees it.
+
+        An X quadrotor with a diagonal inertia flying a yaw-0 reference is symmetric under the
+        mirrors x → −x and y → −y (and so under the half turn about z): the mirrored state,
+        reference and rotor layout give the mirrored flight, with the same gains and the same
+        measures (per-axis |error|, norms). The simulator reproduces this to 1e-15
+        (taco-sim's test `mirrored_flights_mirror_each_other`). So F̂(g, o, τ̄) = F̂(g, Mo, Mτ̄)
+        for the four mirrors M, and the network only needs to learn the quarter of the input
+        space where the lookahead's mean displacement has x ≥ 0 and y ≥ 0: each input is
+        flipped there (sign changes of some columns, the same for every candidate gain of a
+        state, so a search's ranking is that of the canonical state). No extra FLOPs; part of
+        the exported graph."""
+        a, b, tx, ty = (torch.as_tensor(v, dtype=torch.float32)
+                        for v in _mirror_columns(self.d_in))
+        self.register_buffer("canon_a", a)
+        self.register_buffer("canon_b", b)
+        self.register_buffer("canon_tau_x", tx)
+        self.register_buffer("canon_tau_y", ty)
+        self.canonical = True
+
+    def canonical_signs(self, x: torch.Tensor) -> torch.Tensor:
+        """The ±1 per element of `x` that maps each row to its canonical mirror image
+        (`make_canonical`); constant between the mirror planes, so it is also the chain rule's
+        factor from the canonical inputs' gradient to the raw inputs'."""
+        one = torch.ones((), dtype=x.dtype)
+        sx = torch.where((x * self.canon_tau_x).sum(dim=1, keepdim=True) < 0, -one, one)
+        sy = torch.where((x * self.canon_tau_y).sum(dim=1, keepdim=True) < 0, -one, one)
+        return (1 + self.canon_a * (sx - 1)) * (1 + self.canon_b * (sy - 1))
+
+    def canonicalize(self, x: torch.Tensor) -> torch.Tensor:
+        """`x` with every row mapped to its canonical mirror image (`make_canonical`)."""
+        return x * self.canonical_signs(x)
 
     def normalized(self, x: torch.Tensor) -> torch.Tensor:
         """Standardised prediction z (the training space)."""
+        if self.canonical:
+            x = self.canonicalize(x)
         if self.x_log_mask is not None:
             x = torch.where(self.x_log_mask, torch.log(torch.clamp(x, min=LOG_INPUT_FLOOR)), x)
         return self.net((x - self.x_mean) / self.x_std)
@@ -145,7 +198,8 @@ def model_from_state_dict(sd: dict) -> TacoMLP:
     n = lambda k: sd[k].numpy()  # noqa: E731
     m = TacoMLP(n("x_mean"), n("x_std"), n("y_mean"), n("y_std"), n("log_mask"), n("shift"),
                 n("y_cap"), n("c_min"), n("c_max"), hidden=hidden, n_out=sd["y_mean"].shape[0],
-                x_log_mask=n("x_log_mask") if "x_log_mask" in sd else None)
+                x_log_mask=n("x_log_mask") if "x_log_mask" in sd else None,
+                canonical="canon_a" in sd)
     m.load_state_dict(sd)
     return m
 
@@ -173,7 +227,8 @@ def expand_inputs(model: TacoMLP, x_train: np.ndarray, x_log_mask) -> TacoMLP:
     b = {k: v.detach().numpy() for k, v in model.state_dict().items()}
     out = TacoMLP(np.concatenate([b["x_mean"], mean_new]), np.concatenate([b["x_std"], std_new]),
                   b["y_mean"], b["y_std"], b["log_mask"], b["shift"], b["y_cap"], b["c_min"],
-                  b["c_max"], hidden=model.hidden, n_out=model.n_out, x_log_mask=mask)
+                  b["c_max"], hidden=model.hidden, n_out=model.n_out, x_log_mask=mask,
+                  canonical=model.canonical)
     sd = out.state_dict()
     for k, v in model.state_dict().items():
         if k.startswith("net."):
@@ -200,7 +255,7 @@ def widen_hidden(model: TacoMLP, hidden, seed: int = 0) -> TacoMLP:
     torch.manual_seed(seed)
     out = TacoMLP(b["x_mean"], b["x_std"], b["y_mean"], b["y_std"], b["log_mask"], b["shift"],
                   b["y_cap"], b["c_min"], b["c_max"], hidden=hidden, n_out=model.n_out,
-                  x_log_mask=b.get("x_log_mask"))
+                  x_log_mask=b.get("x_log_mask"), canonical=model.canonical)
     sd = out.state_dict()
     old_lin = [m for m in model.net if isinstance(m, nn.Linear)]
     new_idx = [i for i, m in enumerate(out.net) if isinstance(m, nn.Linear)]

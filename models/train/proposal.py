@@ -85,6 +85,8 @@ def parse_args(argv=None):
                    help="log_j: log J per head (every state's relative improvement counts "
                         "alike); j: J itself (dominated by the states with large errors)")
     p.add_argument("--hidden", default="256,256")
+    p.add_argument("--init-from", help="an exported proposal (.onnx) to fine-tune instead of a "
+                                       "fresh network (its widths and heads are kept)")
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -367,8 +369,19 @@ def main(argv=None) -> dict:
     in_all = torch.cat([c_tr, w_tr], 1)
     in_mean, in_std = in_all.mean(0), in_all.std(0).clamp_min(1e-6)
     hidden = [int(h) for h in args.hidden.split(",") if h]
-    net = ProposalNet(in_mean.numpy(), in_std.numpy(), bounds[:, 0], bounds[:, 1], hidden,
-                      args.heads)
+    if args.init_from:
+        # A warm start: an exported π (its weights and input standardisation) fine-tuned
+        # through this F̂, e.g. when F̂ is retrained and π's training states are not at hand.
+        net = proposal_from_onnx(args.init_from).train()
+        if net.d_in != in_all.shape[1] or not np.allclose(net.lo.numpy(), bounds[:, 0]) \
+                or not np.allclose((net.lo + net.width).numpy(), bounds[:, 1]):
+            raise SystemExit(f"--init-from {args.init_from}: its inputs or gain bounds differ "
+                             f"from {args.predictor}'s")
+        hidden, args.heads = list(net.hidden), net.heads
+        log(f"warm start from {args.init_from} ({hidden}, {net.heads} heads)")
+    else:
+        net = ProposalNet(in_mean.numpy(), in_std.numpy(), bounds[:, 0], bounds[:, 1], hidden,
+                          args.heads)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     steps_per_epoch = len(c_tr) // args.batch
     total = steps_per_epoch * args.epochs
@@ -458,7 +471,8 @@ def main(argv=None) -> dict:
                     f"(1 − {eps}) min_k L_k + {eps} mean_k L_k",
             "weights": "half the rows the default weights, half scaled per measure by "
                        "exp(U(−ln 3, ln 3))",
-            "hidden": hidden, "epochs": args.epochs, "batch": args.batch, "lr": args.lr,
+            "hidden": hidden, "init_from": args.init_from,
+            "epochs": args.epochs, "batch": args.batch, "lr": args.lr,
             "lr_schedule": "one-cycle (torch OneCycleLR)", "optimizer": "Adam",
             "wall_time_s": round(state["train_s"], 1), "threads": args.threads,
             "history": state["history"],

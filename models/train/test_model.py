@@ -84,3 +84,92 @@ def test_selection_safety_counts_crashing_choices_on_mixed_states():
     assert out["rules"]["1.0"]["crash_pick"] == 0.0
     # λ = 1: state 0 picks candidate 1 (J 2, best survivor 2), state 1 candidate 3 (J 4 of 1)
     assert out["rules"]["1.0"]["j_ratio_median"] == pytest.approx(2.5)
+
+
+def test_listwise_ce_is_least_for_the_true_order_and_pulls_the_best_down():
+    from .train import listwise_ce
+    true = torch.tensor([[0.0, 0.5, 1.0, 2.0]])
+    right = listwise_ce(true, true, 0.1)
+    swapped = listwise_ce(torch.tensor([[0.5, 0.0, 1.0, 2.0]]), true, 0.1)
+    assert right < swapped
+    # Far-off candidates barely matter: reordering the two worst changes little.
+    tail = listwise_ce(torch.tensor([[0.0, 0.5, 2.0, 1.0]]), true, 0.1)
+    assert abs(float(tail - right)) < 0.01 * abs(float(swapped - right))
+    # A descent step lowers the true best's predicted log J where the prediction ranks it
+    # second, and raises the one it wrongly ranks first.
+    pred = torch.tensor([[0.5, 0.0, 1.0, 2.0]], requires_grad=True)
+    listwise_ce(pred, true, 0.1).backward()
+    assert pred.grad[0, 0] > 0 > pred.grad[0, 1]
+
+
+def test_the_listwise_term_needs_the_ranking_loss():
+    from .train import parse_args
+    base = ["--model", "full", "--data", "x", "--val", "x", "--run-dir", "/tmp/x"]
+    with pytest.raises(SystemExit):
+        parse_args(base + ["--listwise-loss-weight", "1"])
+    with pytest.raises(SystemExit):
+        parse_args(base + ["--group-data", "g", "--rank-loss-weight", "10",
+                           "--listwise-loss-weight", "1", "--listwise-temperature", "0"])
+    args = parse_args(base + ["--group-data", "g", "--rank-loss-weight", "10",
+                              "--listwise-loss-weight", "1"])
+    assert args.listwise_temperature == 0.1
+
+
+def mirror(x, sx, sy):
+    """The mirror image of `full` inputs (x → sx·x, y → sy·y): v and τ̄ as vectors, q and ω
+    as a rotation and a pseudo-vector, gains unchanged."""
+    x = x.clone()
+    x[:, 8] *= sx
+    x[:, 9] *= sy
+    x[:, 11] *= sy
+    x[:, 12] *= sx
+    x[:, 13] *= sx * sy
+    x[:, 15] *= sy
+    x[:, 16] *= sx
+    x[:, 17] *= sx * sy
+    x[:, 18:81:3] *= sx
+    x[:, 19:81:3] *= sy
+    return x
+
+
+def test_a_canonical_model_predicts_the_same_for_every_mirror_image():
+    m = small_model(d_in=81)
+    x = torch.randn(32, 81)
+    plain = m(x)
+    assert not torch.allclose(plain, m(mirror(x, -1, 1)))  # no symmetry without it
+    m.make_canonical()
+    c = m(x)
+    for sx, sy in [(1, -1), (-1, 1), (-1, -1)]:
+        torch.testing.assert_close(m(mirror(x, sx, sy)), c, rtol=0, atol=0)
+    # Inputs already canonical (lookahead sums ≥ 0 in x and y) are left as they are.
+    xc = torch.cat([mirror(r[None], -1 if r[18:81:3].sum() < 0 else 1,
+                           -1 if r[19:81:3].sum() < 0 else 1) for r in x])
+    torch.testing.assert_close(m.canonicalize(xc), xc, rtol=0, atol=0)
+    torch.testing.assert_close(m(xc), c, rtol=0, atol=0)
+
+
+def test_canonical_survives_the_state_dict_widening_and_onnx_tensors():
+    from .grad import taco_mlp_from_state
+    from .model import model_from_state_dict
+    m = small_model(d_in=81)
+    m.make_canonical()
+    x = torch.randn(16, 81)
+    for other in (model_from_state_dict(m.state_dict()), taco_mlp_from_state(m.state_dict()),
+                  widen_hidden(m, (20, 20, 10))):
+        assert other.canonical
+        torch.testing.assert_close(other(mirror(x, -1, -1)), m(x), rtol=1e-6, atol=1e-6)
+
+
+def test_the_hand_gradient_of_a_canonical_model_is_autograd_s():
+    # grad.py writes ∂J/∂x by hand; through the mirror it is the canonical input's gradient
+    # times the signs (a regression guard: without them half the rows' τ̄ gradients flip).
+    from .grad import CostGrad
+    m = small_model(d_in=81)
+    m.make_canonical()
+    x = torch.randn(64, 81, requires_grad=True)
+    w = torch.rand(64, 8)
+    c, cost, g = CostGrad(m)(x, w)
+    (m(x) * w).sum().backward()
+    torch.testing.assert_close(c, m(x))
+    torch.testing.assert_close(g, x.grad, rtol=1e-5, atol=1e-6)
+    assert (x[:, 18:81:3].sum(1) < 0).any() and (x[:, 19:81:3].sum(1) < 0).any()

@@ -25,6 +25,11 @@ each step adds λ times a within-state loss on their groups: the mean squared er
 *centred* log cost, ((log Ĵᵢ − mean_group log Ĵ) − (log Jᵢ − mean_group log J))², with
 J = wᵀc (+ 1 % of the median J). The state's overall difficulty cancels out of it, so it
 trains exactly what the gain search uses: how J changes with the gains at one state.
+
+Listwise term (`--listwise-loss-weight μ --listwise-temperature T`, with the ranking loss's
+groups): μ times the cross-entropy between the group's true and predicted softmax(−log J / T)
+(ListNet, Cao et al. 2007, on log cost). The centred MSE weighs every candidate alike; this
+term concentrates on the candidates near the group's best, which is all that argmin Ĵ uses.
 """
 
 from __future__ import annotations
@@ -62,6 +67,11 @@ def parse_args(argv=None):
                    help="use only the first GROUP_LIMIT rows of each --group-data dataset")
     p.add_argument("--rank-loss-weight", type=float, default=0.0,
                    help="weight λ of the within-state centred log-J loss on --group-data")
+    p.add_argument("--listwise-loss-weight", type=float, default=0.0,
+                   help="weight μ of the within-state listwise cross-entropy on --group-data "
+                        "(module docs)")
+    p.add_argument("--listwise-temperature", type=float, default=0.1,
+                   help="temperature T of the listwise term, in log-J units")
     p.add_argument("--val", required=True, help="held-out validation dataset folder")
     p.add_argument("--rank", help="ranking dataset folder (--gains-per-state > 1)")
     p.add_argument("--limit", type=int, help="use only the first LIMIT training samples")
@@ -106,10 +116,20 @@ def parse_args(argv=None):
     p.add_argument("--widen", type=int, nargs="+",
                    help="with --init-from: grow the hidden layers to these widths, keeping the "
                         "model's predictions (model.widen_hidden)")
+    p.add_argument("--canonical", action="store_true",
+                   help="map every input to its canonical mirror image (the X quadrotor's "
+                        "mirror symmetries, model.TacoMLP.make_canonical); a warm start keeps "
+                        "its weights")
     p.add_argument("--horizon-steps", type=int, default=D.HORIZON_STEPS,
                    help="the datasets' horizon H in control steps: 100 (1 s) for the predictor "
                         "F̂; longer for a horizon guard (models/README.md)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.listwise_loss_weight and not (args.group_data and args.rank_loss_weight):
+        p.error("--listwise-loss-weight is added to the ranking loss: it needs --group-data "
+                "and --rank-loss-weight > 0")
+    if not (args.listwise_temperature > 0 and math.isfinite(args.listwise_temperature)):
+        p.error(f"--listwise-temperature must be finite and > 0, got {args.listwise_temperature}")
+    return args
 
 
 def log(msg: str) -> None:
@@ -145,8 +165,10 @@ class RankLoss:
     """The within-state ranking loss on groups of G rows (module docstring): centred log J.
     `c_groups` are the grouped rows' targets, in physical units."""
 
-    def __init__(self, model: TacoMLP, c_groups: np.ndarray, g: int, w, weight: float):
+    def __init__(self, model: TacoMLP, c_groups: np.ndarray, g: int, w, weight: float,
+                 listwise_weight: float = 0.0, temperature: float = 0.1):
         self.g, self.weight = g, weight
+        self.listwise_weight, self.temperature = listwise_weight, temperature
         self.w = torch.as_tensor(np.asarray(w, dtype=np.float32))
         j = c_groups.astype(np.float64) @ np.asarray(w, dtype=np.float64)
         self.eps = float(0.01 * np.median(j))
@@ -160,8 +182,25 @@ class RankLoss:
     def __call__(self, z_pred: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """The loss of the standardised predictions `z_pred` of the grouped rows `rows`
         (indices into `c_groups`, whole groups in order)."""
+        return self.terms(z_pred, rows)[0]
+
+    def terms(self, z_pred: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(centred log-J MSE, the weighted sum of both terms that the step adds)."""
         c = self.model.physical(z_pred)
-        return ((self.log_j_centred(c) - self.log_j_centred(self.c[rows])) ** 2).mean()
+        pred, true = self.log_j_centred(c), self.log_j_centred(self.c[rows])
+        mse = ((pred - true) ** 2).mean()
+        total = self.weight * mse
+        if self.listwise_weight:
+            total = total + self.listwise_weight * listwise_ce(pred, true, self.temperature)
+        return mse, total
+
+
+def listwise_ce(log_j_pred: torch.Tensor, log_j_true: torch.Tensor, t: float) -> torch.Tensor:
+    """Mean over groups (rows of the [groups, G] inputs) of the cross-entropy between the true
+    and the predicted softmax(−log J / t): small when the predicted low-cost candidates are the
+    true ones."""
+    p = torch.softmax(-log_j_true / t, dim=1)
+    return -(p * torch.log_softmax(-log_j_pred / t, dim=1)).sum(dim=1).mean()
 
 
 def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=None):
@@ -231,9 +270,9 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=
             z_pred = model.normalized(x_tr[idx])
             loss = mse = ((z_pred - z_tr[idx]) ** 2).mean()
             if gperm is not None and len(grp):
-                rl = rank_loss(z_pred[-len(rows):], rows)
+                rl, weighted = rank_loss.terms(z_pred[-len(rows):], rows)
                 run_rank += rl.item() * len(idx)
-                loss = loss + rank_loss.weight * rl
+                loss = loss + weighted
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -445,10 +484,18 @@ def main(argv=None) -> dict:
         transform = TargetTransform(args.target_transform, c_tr)
         model = build_model(train.x, c_tr, transform, D.input_log_mask(args.model),
                             hidden=args.hidden)
+    if args.canonical and not model.canonical:
+        if args.model not in ("full", "full_airframe"):
+            raise SystemExit(f"--canonical: the {args.model} layout has no lookahead to "
+                             f"mirror by")
+        model.make_canonical()
+        log("inputs mapped to their canonical mirror image (model.TacoMLP.make_canonical)")
     baseline = c_tr.mean(axis=0, dtype=np.float64)  # the predict-the-mean baseline
     history = []
     if args.resume:
         ckpt = torch.load(args.resume, weights_only=False)
+        if "canon_a" in ckpt["state_dict"] and not model.canonical:
+            model.make_canonical()
         model.load_state_dict(ckpt["state_dict"])
         history = ckpt["history"]
         init_airframe_box = ckpt.get("airframe_bounds")
@@ -475,7 +522,8 @@ def main(argv=None) -> dict:
     log(f"{train.samples} train / {val.samples} val samples, D={model.d_in}, {n_params} parameters,"
         f" {args.epochs} epochs of {math.ceil(train.samples / args.batch)} steps")
     rank_loss = RankLoss(model, c_tr[n_plain:], group_g, args.cost_weights,
-                         args.rank_loss_weight) if group_g else None
+                         args.rank_loss_weight, args.listwise_loss_weight,
+                         args.listwise_temperature) if group_g else None
     wall, steps = fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain, rank_loss) \
         if args.epochs > 0 else (0.0, 0)
     prev = torch.load(args.resume, weights_only=False) if args.resume else {}
@@ -514,7 +562,10 @@ def main(argv=None) -> dict:
         "optimizer": "Adam (betas 0.9, 0.999, no weight decay)",
         "loss": "MSE on standardised transformed targets"
                 + (f" + {args.rank_loss_weight} x within-state centred log-J MSE on "
-                   f"{train.samples - n_plain} grouped rows (G = {group_g})" if group_g else ""),
+                   f"{train.samples - n_plain} grouped rows (G = {group_g})" if group_g else "")
+                + (f" + {args.listwise_loss_weight} x listwise softmax(-log J / "
+                   f"{args.listwise_temperature}) cross-entropy" if group_g and
+                   args.listwise_loss_weight else ""),
         "target_transform": transform.describe(),
         "crash_penalty": dict(zip(D.MEASURE_NAMES, map(float, penalty))),
         "warm_start": warm_start,
@@ -606,6 +657,12 @@ def export(args, model, train, val, validation, training, airframe_box) -> None:
         # run's and, through the checkpoints, its warm starts').
         meta["airframe_names"] = D.AIRFRAME_NAMES
         meta["airframe_bounds"] = airframe_box
+    if model.canonical:
+        meta["input_symmetry"] = (
+            "canonical mirror image: each input is mapped, inside the graph, to the mirror "
+            "image (x -> -x and/or y -> -y of v, q, omega and the lookahead) whose lookahead "
+            "displacements sum to x >= 0 and y >= 0; the X quadrotor's flights are symmetric "
+            "under these mirrors (models/train/model.py, TacoMLP.make_canonical)")
     assert len(meta["input_layout"]) == meta["input_dim"]
     E.write_json(os.path.join(args.out, f"{stem}.json"), meta)
     inputs = E.fixture_inputs(val.x, val.crashed, bounds, rng)
