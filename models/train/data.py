@@ -56,6 +56,32 @@ INPUT_LAYOUTS = {
 }
 
 
+def mirror_columns(d_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """0/1 masks over the inputs of `full` and `full_airframe` (their first 81 columns are
+    the same; the airframe after them never changes): (a) the columns that change sign under
+    the mirror x → −x, (b) those that change sign under y → −y (a column in both changes under
+    either), and the τ̄ x and y columns. v and τ̄ are vectors; q = (x, y, z, w) is a rotation
+    (M R M: x gets the sign of y's mirror, y of x's, z of both) and ω a pseudo-vector (the
+    same). Gains and measures do not change (model.TacoMLP.make_canonical)."""
+    a, b = np.zeros(d_in), np.zeros(d_in)
+    a[[8, 12, 13, 16, 17]] = 1.0      # vx; qy, qz; ωy, ωz
+    b[[9, 11, 13, 15, 17]] = 1.0      # vy; qx, qz; ωx, ωz
+    tau_x, tau_y = np.zeros(d_in), np.zeros(d_in)
+    tau_x[18:81:3] = 1.0
+    tau_y[19:81:3] = 1.0
+    return a + tau_x, b + tau_y, tau_x, tau_y
+
+
+def mirrored(x: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """The mirror image (x → sx·x, y → sy·y, sx, sy = ±1) of `full` / `full_airframe` inputs."""
+    a, b, _, _ = mirror_columns(x.shape[1])
+    return (x * ((1 + a * (sx - 1)) * (1 + b * (sy - 1)))).astype(x.dtype)
+
+
+#: The four mirror images (sx, sy) of the X quadrotor's symmetry group.
+MIRRORS = ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
+
+
 def variant_of(meta: dict) -> str | None:
     """The INPUT_LAYOUTS key whose layout a model's metadata lists as its `input_layout`, or
     None. A guard (`full_guard`, `full_airframe_guard`) or an ensemble member has its

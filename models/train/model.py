@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .data import mirror_columns
+
 HIDDEN = (512, 512, 256, 256)
 TARGET_TRANSFORMS = ("standard", "log1p", "log")
 #: Index of mean_thrust_n, which can be negative (commanded collective thrust) and is never
@@ -89,20 +91,6 @@ def log_inputs(x: np.ndarray, x_log_mask) -> np.ndarray:
     return x
 
 
-#: The input columns of the first 81 inputs of `full` and `full_airframe`
-#: (data.INPUT_LAYOUTS: 8 gains, v, q (x, y, z, w), ω, then τ̄ k-major) that change sign under
-#: the mirror x → −x (`a`) and under the mirror y → −y (`b`); a column in both changes sign
-#: under either. Gains and measures (per-axis absolute errors and norms) do not change.
-def _mirror_columns(d_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    a, b = np.zeros(d_in), np.zeros(d_in)
-    a[[8, 12, 13, 16, 17]] = 1.0      # vx; qy, qz; ωy, ωz
-    b[[9, 11, 13, 15, 17]] = 1.0      # vy; qx, qz; ωx, ωz
-    tau_x, tau_y = np.zeros(d_in), np.zeros(d_in)
-    tau_x[18:81:3] = 1.0
-    tau_y[19:81:3] = 1.0
-    return a + tau_x, b + tau_y, tau_x, tau_y
-
-
 class TacoMLP(nn.Module):
     """MLP with ReLU hidden layers; raw x in, physical c out. With `x_log_mask`, the masked
     inputs enter as their log (before the standardisation, whose statistics are of the log)."""
@@ -151,7 +139,7 @@ class TacoMLP(nn.Module):
         state, so a search's ranking is that of the canonical state). No extra FLOPs; part of
         the exported graph."""
         a, b, tx, ty = (torch.as_tensor(v, dtype=torch.float32)
-                        for v in _mirror_columns(self.d_in))
+                        for v in mirror_columns(self.d_in))
         self.register_buffer("canon_a", a)
         self.register_buffer("canon_b", b)
         self.register_buffer("canon_tau_x", tx)

@@ -13,6 +13,10 @@ candidate that crashes within the horizon, per λ:
 
     python -m models.train.rank_onnx --model models/full_airframe.json \
         --guard models/full_airframe_guard.json --data /work/data/gd/op_hb_val_s0
+
+With `--mirror-average` it adds the ranking of the mean prediction over the input's four mirror
+images (`mirror_average`): the X quadrotor's flights are mirror-symmetric, so the gap to the
+plain ranking is what the model's own asymmetry costs (docs/results.md, "Mirror symmetry").
 """
 from __future__ import annotations
 
@@ -56,6 +60,9 @@ def main() -> None:
                    "report metrics.selection_safety of argmin (Ĵ + λ·Ĵ_guard) for --lambdas")
     p.add_argument("--lambdas", type=float, nargs="+", default=[0.0, 0.3, 0.6, 1.0],
                    help="guard weights λ for --guard")
+    p.add_argument("--mirror-average", action="store_true",
+                   help="also rank by the mean prediction over the input's four mirror images "
+                        "(data.MIRRORS; 4x the rows): how much the model's own asymmetry costs")
     args = p.parse_args()
     with open(args.model) as f:
         meta = json.load(f)
@@ -77,6 +84,12 @@ def main() -> None:
     pred = predict(os.path.join(here, meta["onnx"]), ds.x)
     w = meta["default_cost_weights"]
     out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, w)
+    if args.mirror_average:
+        if variant_of(meta) not in ("full", "full_airframe"):
+            raise SystemExit(f"--mirror-average: {args.model} has no lookahead to mirror")
+        onnx = os.path.join(here, meta["onnx"])
+        mean = np.mean([predict(onnx, D.mirrored(ds.x, sx, sy)) for sx, sy in D.MIRRORS], axis=0)
+        out["mirror_average"] = M.ranking_metrics(mean, ds.measures, ds.crashed, group, w)
     if args.ensemble:
         members = (meta.get("ensemble") or {}).get("members") or []
         if not members:

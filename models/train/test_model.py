@@ -173,3 +173,13 @@ def test_the_hand_gradient_of_a_canonical_model_is_autograd_s():
     torch.testing.assert_close(c, m(x))
     torch.testing.assert_close(g, x.grad, rtol=1e-5, atol=1e-6)
     assert (x[:, 18:81:3].sum(1) < 0).any() and (x[:, 19:81:3].sum(1) < 0).any()
+
+
+def test_data_mirrored_is_the_mirror_image_and_an_involution():
+    from .data import MIRRORS, mirrored
+    x = np.random.default_rng(0).normal(size=(8, 96)).astype(np.float32)
+    for sx, sy in MIRRORS:
+        m = mirrored(x, sx, sy)
+        np.testing.assert_array_equal(m[:, :81], mirror(torch.from_numpy(x), sx, sy)[:, :81])
+        np.testing.assert_array_equal(m[:, 81:], x[:, 81:])  # the airframe never flips
+        np.testing.assert_array_equal(mirrored(m, sx, sy), x)
