@@ -80,15 +80,17 @@ def main() -> None:
     group = int(ds.manifest["config"].get("gains_per_state", 1))
     if group < 2:
         raise SystemExit(f"{args.data}: gains_per_state is {group}; a ranking set needs >= 2")
+    if args.mirror_average and variant_of(meta) not in ("full", "full_airframe"):
+        raise SystemExit(f"--mirror-average: {args.model} has no lookahead to mirror")
     here = os.path.dirname(args.model)
-    pred = predict(os.path.join(here, meta["onnx"]), ds.x)
+    onnx = os.path.join(here, meta["onnx"])
+    pred = predict(onnx, ds.x)
     w = meta["default_cost_weights"]
     out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, w)
     if args.mirror_average:
-        if variant_of(meta) not in ("full", "full_airframe"):
-            raise SystemExit(f"--mirror-average: {args.model} has no lookahead to mirror")
-        onnx = os.path.join(here, meta["onnx"])
-        mean = np.mean([predict(onnx, D.mirrored(ds.x, sx, sy)) for sx, sy in D.MIRRORS], axis=0)
+        assert D.MIRRORS[0] == (1.0, 1.0)  # the identity: `pred` itself
+        mean = np.mean([pred] + [predict(onnx, D.mirrored(ds.x, sx, sy))
+                                 for sx, sy in D.MIRRORS[1:]], axis=0)
         out["mirror_average"] = M.ranking_metrics(mean, ds.measures, ds.crashed, group, w)
     if args.ensemble:
         members = (meta.get("ensemble") or {}).get("members") or []

@@ -179,13 +179,10 @@ class RankLoss:
         lj = torch.log(c @ self.w + self.eps).view(-1, self.g)
         return lj - lj.mean(dim=1, keepdim=True)
 
-    def __call__(self, z_pred: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """The loss of the standardised predictions `z_pred` of the grouped rows `rows`
-        (indices into `c_groups`, whole groups in order)."""
-        return self.terms(z_pred, rows)[0]
-
-    def terms(self, z_pred: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(centred log-J MSE, the weighted sum of both terms that the step adds)."""
+    def __call__(self, z_pred: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For the standardised predictions `z_pred` of the grouped rows `rows` (indices into
+        `c_groups`, whole groups in order): (the centred log-J MSE, the weighted sum of it and
+        the listwise term that the step adds)."""
         c = self.model.physical(z_pred)
         pred, true = self.log_j_centred(c), self.log_j_centred(self.c[rows])
         mse = ((pred - true) ** 2).mean()
@@ -270,7 +267,7 @@ def fit(model, x_tr, z_tr, x_val, z_val, args, history, n_plain=None, rank_loss=
             z_pred = model.normalized(x_tr[idx])
             loss = mse = ((z_pred - z_tr[idx]) ** 2).mean()
             if gperm is not None and len(grp):
-                rl, weighted = rank_loss.terms(z_pred[-len(rows):], rows)
+                rl, weighted = rank_loss(z_pred[-len(rows):], rows)
                 run_rank += rl.item() * len(idx)
                 loss = loss + weighted
             opt.zero_grad(set_to_none=True)

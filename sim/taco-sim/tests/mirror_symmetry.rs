@@ -70,7 +70,7 @@ fn deviation(a: &[TraceRow], b: &[TraceRow], sx: f64, sy: f64) -> f64 {
 fn mirrored_flights_mirror_each_other() {
     for preset in ["crazyflie", "hummingbird", "crazyflie-brushless"] {
         let a = scenario(preset, 1.0, 1.0).rollout().unwrap();
-        // The flight goes somewhere: metres of travel, rad/s of body rates.
+        // The flight goes somewhere: more than a metre along x.
         let travel = a
             .iter()
             .map(|r| r.state.pos_world_m[0].abs())
