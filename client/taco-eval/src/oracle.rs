@@ -55,6 +55,11 @@ pub struct OracleConfig {
     pub weights: [f64; NUM_MEASURES],
     pub horizon_steps: u64,
     pub replan_steps: u64,
+    /// Adaptive: the optimised gains are applied this many control steps after the state they
+    /// were optimised from (0: at once, the paper's oracle). With 5 (50 ms) the oracle meets
+    /// the same delay as TACO's lockstep replies, so the two differ only in the predictor and
+    /// the search.
+    pub latency_steps: u64,
 }
 
 impl OracleConfig {
@@ -69,6 +74,7 @@ impl OracleConfig {
             weights: DEFAULT_COST_WEIGHTS,
             horizon_steps: 100,
             replan_steps: 50,
+            latency_steps: 0,
         }
     }
 
@@ -119,6 +125,15 @@ impl OracleConfig {
         }
         if self.replan_steps == 0 {
             return Err(FieldError::new("replan_steps", "must be positive"));
+        }
+        if self.latency_steps >= self.replan_steps {
+            return Err(FieldError::new(
+                "latency_steps",
+                format!(
+                    "must be below replan_steps ({}), got {}",
+                    self.replan_steps, self.latency_steps
+                ),
+            ));
         }
         Ok(())
     }
@@ -292,9 +307,18 @@ pub fn fly_adaptive(
     let n = spec.trajectories.len();
     let mut stats = vec![AdaptiveStats::default(); n];
     let mut step = 0u64;
+    // Gains found at a replan, waiting for their step (latency_steps > 0).
+    let mut pending: Vec<(usize, Gains)> = Vec::new();
     let out = fly_with(spec, |fleet: &mut SimFleet, _now_s| {
         let k = step;
         step += 1;
+        if k % cfg.replan_steps == cfg.latency_steps {
+            for (i, g) in pending.drain(..) {
+                if fleet.is_active(i) {
+                    fleet.apply_gains(i, &g);
+                }
+            }
+        }
         if !k.is_multiple_of(cfg.replan_steps) {
             return;
         }
@@ -320,7 +344,11 @@ pub fn fly_adaptive(
             .collect();
         let dt = t0.elapsed().as_secs_f64() / found.len().max(1) as f64;
         for (i, o) in found {
-            fleet.apply_gains(i, &o.gains);
+            if cfg.latency_steps == 0 {
+                fleet.apply_gains(i, &o.gains);
+            } else {
+                pending.push((i, o.gains));
+            }
             stats[i].replans += 1;
             stats[i].evals += o.evals as u64;
             stats[i].optimise_s += dt;
@@ -413,6 +441,17 @@ mod tests {
         assert_eq!(stats[0].replans, flown.div_ceil(50));
         let (again, _) = fly_adaptive(&spec, &cfg).unwrap();
         assert_eq!(again.vehicles[0].mean_err_m, v.mean_err_m);
+        // With a 50 ms delay the same optimisations land later: a different, still
+        // deterministic flight, and the same number of replans.
+        let late = OracleConfig {
+            latency_steps: 5,
+            ..cfg.clone()
+        };
+        let (d, d_stats) = fly_adaptive(&spec, &late).unwrap();
+        assert_ne!(d.vehicles[0].mean_err_m, v.mean_err_m);
+        assert_eq!(d_stats[0].replans, stats[0].replans);
+        let (d2, _) = fly_adaptive(&spec, &late).unwrap();
+        assert_eq!(d2.vehicles[0].mean_err_m, d.vehicles[0].mean_err_m);
     }
 
     #[test]
@@ -423,6 +462,9 @@ mod tests {
         let mut c = OracleConfig::static_default(0);
         c.sigma = f64::NAN;
         assert!(c.validate().is_err());
+        let mut c = OracleConfig::adaptive_default(0);
+        c.latency_steps = c.replan_steps;
+        assert_eq!(c.validate().unwrap_err().field, "latency_steps");
         let mut c = OracleConfig::static_default(0);
         c.bounds[6] = [600.0, 200.0];
         assert_eq!(c.validate().unwrap_err().field, "bounds[6]");

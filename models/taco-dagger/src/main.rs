@@ -36,6 +36,13 @@ struct Cli {
     /// Fraction of sample states from the tuner's flights (the rest: perturbed states).
     #[arg(long, default_value_t = 1.0)]
     closed_loop_fraction: f64,
+    /// Of each state's `gains_per_state` samples, how many (the last) label perturbations of
+    /// the gains the tuner flies there instead of uniform gains (taco_sim::datagen).
+    #[arg(long)]
+    local_gains_per_state: Option<u64>,
+    /// σ of those perturbations, a fraction of each gain's bound width.
+    #[arg(long)]
+    local_gain_std: Option<f64>,
     /// Probability of uniform gains instead of the tuner's at a replan.
     #[arg(long, default_value_t = 0.2)]
     explore: f64,
@@ -77,6 +84,12 @@ fn main() -> Result<()> {
     };
     config.seed = cli.seed;
     config.closed_loop_fraction = cli.closed_loop_fraction;
+    if let Some(k) = cli.local_gains_per_state {
+        config.local_gains_per_state = k;
+    }
+    if let Some(s) = cli.local_gain_std {
+        config.local_gain_std = s;
+    }
     let default = served_budget(&cli.model, cli.mode)?;
     let policy_cfg = TunerPolicyConfig {
         explore: cli.explore,

@@ -20,6 +20,15 @@
 //! one flight at a time in effect: what it returns for a flight may depend only on that
 //! flight's state, reference, replan index and random stream, which keeps shards tiling.
 //!
+//! Local gain labels (`local_gains_per_state` > 0, issue #13): the search compares candidates
+//! near the gains the tuner flies (its anchors and their perturbations), but uniform labels
+//! rarely fall there, so F̂ is least accurate exactly where its argmin is taken (the
+//! optimiser's curse). In a closed-loop sample state's run of `gains_per_state` samples, the
+//! last `local_gains_per_state` label instead Gaussian perturbations (σ = `local_gain_std` ×
+//! each gain's bound width, clamped, as the server's search perturbs) of the gains the flight
+//! flies at that state — with `taco-dagger`, the tuner's own recent answer. Perturbed
+//! (non-closed-loop) states keep uniform gains.
+//!
 //! Airframes (`airframes`, issue #16): instead of the one `vehicle`, runs of
 //! `samples_per_airframe` consecutive samples each fly an airframe drawn from a weighted mixture
 //! of preset families ([`crate::airframes`]); `airframe.npy` records each sample's parameters.
@@ -36,6 +45,7 @@ use std::sync::Arc;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::Distribution;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use taco_core::layout::{
@@ -106,6 +116,14 @@ pub struct DatagenConfig {
     /// Closed-loop states further than this from the reference keep the perturbed state, m.
     #[serde(default = "three_metres")]
     pub closed_loop_max_pos_err_m: f64,
+    /// Of each closed-loop state's `gains_per_state` samples, how many (the last ones) label
+    /// perturbations of the flight's own gains instead of uniform gains (module docs); 0 =
+    /// none.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub local_gains_per_state: u64,
+    /// σ of those perturbations, as a fraction of each gain's bound width.
+    #[serde(default = "local_std", skip_serializing_if = "is_local_std")]
+    pub local_gain_std: f64,
     pub horizon_steps: u64,
     pub dt_s: f64,
     pub lookahead_dt_s: f64,
@@ -129,6 +147,19 @@ fn three_metres() -> f64 {
     3.0
 }
 
+fn local_std() -> f64 {
+    0.1
+}
+
+// Datasets without local labels keep the manifests they had.
+fn is_zero(v: &u64) -> bool {
+    *v == 0
+}
+
+fn is_local_std(v: &f64) -> bool {
+    *v == local_std()
+}
+
 impl Default for DatagenConfig {
     fn default() -> Self {
         Self {
@@ -149,6 +180,8 @@ impl Default for DatagenConfig {
             closed_loop_fraction: 0.0,
             closed_loop_gain_hold_s: half_second(),
             closed_loop_max_pos_err_m: three_metres(),
+            local_gains_per_state: 0,
+            local_gain_std: local_std(),
             horizon_steps: u64::from(HORIZON_STEPS),
             dt_s: CONTROL_DT_S,
             lookahead_dt_s: LOOKAHEAD_DT_S,
@@ -184,6 +217,24 @@ impl DatagenConfig {
                     "must be >= 1 and divide samples_per_trajectory ({}), got {}",
                     self.samples_per_trajectory, self.gains_per_state
                 ),
+            ));
+        }
+        if self.local_gains_per_state > self.gains_per_state {
+            return Err(FieldError::new(
+                "local_gains_per_state",
+                format!(
+                    "must be at most gains_per_state ({}), got {}",
+                    self.gains_per_state, self.local_gains_per_state
+                ),
+            ));
+        }
+        if !(self.local_gain_std.is_finite()
+            && self.local_gain_std > 0.0
+            && self.local_gain_std <= 1.0)
+        {
+            return Err(FieldError::new(
+                "local_gain_std",
+                format!("must be in (0, 1], got {}", self.local_gain_std),
             ));
         }
         let [s0, s1] = self.speed_m_s;
@@ -333,6 +384,7 @@ const SAMPLE_SALT: u64 = 0x7ac0_5a3b_1e00_0002;
 const GAIN_SALT: u64 = 0x7ac0_9a17_0000_0003;
 const CLOSED_LOOP_SALT: u64 = 0x7ac0_c10d_0000_0004;
 const AIRFRAME_SALT: u64 = 0x7ac0_a1f2_0000_0005;
+const LOCAL_GAIN_SALT: u64 = 0x7ac0_10ca_0000_0006;
 
 /// The airframe of run `k` of `samples_per_airframe` samples (deterministic in (seed, k)).
 pub fn run_airframe(
@@ -551,6 +603,17 @@ pub fn random_gains(cfg: &DatagenConfig, rng: &mut impl Rng) -> Gains {
     Gains::from_array(std::array::from_fn(|k| uniform(rng, cfg.gain_bounds[k])))
 }
 
+/// A Gaussian perturbation of `centre` (σ = `local_gain_std` × each bound's width), clamped
+/// into `cfg.gain_bounds`; one normal draw per gain, in gain order.
+pub fn local_gains(cfg: &DatagenConfig, centre: &Gains, rng: &mut impl Rng) -> Gains {
+    let c = centre.to_array();
+    Gains::from_array(std::array::from_fn(|k| {
+        let [lo, hi] = cfg.gain_bounds[k];
+        let n: f64 = rand_distr::StandardNormal.sample(rng);
+        (c[k] + n * cfg.local_gain_std * (hi - lo)).clamp(lo, hi)
+    }))
+}
+
 /// Replaces the perturbed states of the block's closed-loop sample states (module docs) by the
 /// states their closed-loop flights reach, the gains picked by `policy`. `inits[j]` is sample
 /// `first + j`.
@@ -642,7 +705,8 @@ fn apply_closed_loop<P: GainPolicy>(
         .collect();
     let mut order: Vec<usize> = (0..flights.len()).collect();
     order.sort_by_key(|&f| flights[f].at_step);
-    let mut reached: Vec<Option<VehicleState>> = vec![None; flights.len()];
+    // The state each flight reaches at its sample time and the gains it flies there.
+    let mut reached: Vec<Option<(VehicleState, Gains)>> = vec![None; flights.len()];
     let mut sim = BatchSim::new(model.clone(), setups);
     let mut next = 0;
     let mut step = 0u64;
@@ -658,7 +722,7 @@ fn apply_closed_loop<P: GainPolicy>(
             if matches!(sim.status(f), VehicleStatus::Flying)
                 && err <= cfg.closed_loop_max_pos_err_m
             {
-                reached[f] = Some(st);
+                reached[f] = Some((st, flown[f]));
             }
             next += 1;
         }
@@ -679,16 +743,20 @@ fn apply_closed_loop<P: GainPolicy>(
             }
         }
     }
-    let by_state: std::collections::HashMap<u64, (u64, VehicleState)> = flights
+    let by_state: std::collections::HashMap<u64, (u64, VehicleState, Gains)> = flights
         .iter()
         .zip(reached)
-        .filter_map(|(fl, st)| st.map(|st| (fl.state_index, (fl.at_step, st))))
+        .filter_map(|(fl, r)| r.map(|(st, g)| (fl.state_index, (fl.at_step, st, g))))
         .collect();
+    let local_from = cfg.gains_per_state - cfg.local_gains_per_state;
     for (j, s) in inits.iter_mut().enumerate() {
         let i = first + j as u64;
-        if let Some((at_step, st)) = by_state.get(&(i / cfg.gains_per_state)) {
+        if let Some((at_step, st, flown)) = by_state.get(&(i / cfg.gains_per_state)) {
             s.setup.state = *st;
             s.setup.t0_s = *at_step as f64 * cfg.dt_s;
+            if i % cfg.gains_per_state >= local_from {
+                s.setup.gains = local_gains(cfg, flown, &mut stream(cfg.seed, LOCAL_GAIN_SALT, i));
+            }
         }
     }
     Ok(())
@@ -1045,6 +1113,85 @@ mod tests {
         assert!(differ > n as usize / 2, "{differ} of {n} states differ");
         // The default policy through the generic entry point is the default generator.
         assert_eq!(generate_with(&cfg, 0..n, &mut RandomGains).unwrap(), random);
+    }
+
+    #[test]
+    fn local_gain_labels_perturb_the_flown_gains_and_tile_across_shards() {
+        struct Nominal;
+        impl GainPolicy for Nominal {
+            type Error = Never;
+            fn choose(
+                &mut self,
+                _: &DatagenConfig,
+                flights: &mut [PolicyFlight<'_>],
+            ) -> Result<Vec<Gains>, Never> {
+                Ok(vec![Gains::NOMINAL; flights.len()])
+            }
+        }
+        let cfg = DatagenConfig {
+            closed_loop_fraction: 1.0,
+            gains_per_state: 8,
+            local_gains_per_state: 3,
+            local_gain_std: 0.02,
+            ..Default::default()
+        };
+        let all = generate_with(&cfg, 0..64, &mut Nominal).unwrap();
+        let nominal = Gains::NOMINAL.to_array();
+        // Within 6 σ of the flown (nominal) gains on every axis: the 3 local labels of each
+        // state; the 5 uniform ones are not (with σ = 2 % of the box).
+        let near = |g: &[f32; 8]| {
+            (0..8).all(|k| {
+                let [lo, hi] = cfg.gain_bounds[k];
+                (f64::from(g[k]) - nominal[k]).abs() <= 6.0 * 0.02 * (hi - lo) + 1e-4 * hi
+            })
+        };
+        // A state whose flight crashed or strayed keeps its perturbed state and uniform labels.
+        let mut closed_loop = 0;
+        for (s, group) in all.gains.chunks(8).enumerate() {
+            let flags: Vec<bool> = group.iter().map(near).collect();
+            assert!(flags[..5].iter().all(|f| !f), "state {s}: {group:?}");
+            assert!(flags[5..].iter().all(|f| *f) || flags[5..].iter().all(|f| !f));
+            closed_loop += usize::from(flags[5]);
+        }
+        assert!(closed_loop >= 5, "{closed_loop} of 8 states closed-loop");
+        // The local labels differ from each other and from the centre.
+        assert_ne!(all.gains[5], all.gains[6]);
+        assert!(
+            all.gains[5]
+                .iter()
+                .zip(nominal)
+                .any(|(a, b)| f64::from(*a) != b)
+        );
+        // Shards reproduce the single run, cut inside a state's run of samples.
+        let mut parts = generate_with(&cfg, 0..29, &mut Nominal).unwrap();
+        parts.append(generate_with(&cfg, 29..64, &mut Nominal).unwrap());
+        assert_eq!(parts.gains, all.gains);
+        assert_eq!(parts.measures, all.measures);
+        // Without closed-loop states every label stays uniform.
+        let open = DatagenConfig {
+            closed_loop_fraction: 0.0,
+            ..cfg.clone()
+        };
+        let o = generate_with(&open, 0..64, &mut Nominal).unwrap();
+        assert!(o.gains.iter().filter(|g| near(g)).count() < 4);
+        for (f, bad) in [
+            (
+                "local_gains_per_state",
+                DatagenConfig {
+                    local_gains_per_state: 9,
+                    ..cfg.clone()
+                },
+            ),
+            (
+                "local_gain_std",
+                DatagenConfig {
+                    local_gain_std: 0.0,
+                    ..cfg.clone()
+                },
+            ),
+        ] {
+            assert_eq!(bad.validate().unwrap_err().field, f);
+        }
     }
 
     #[test]

@@ -43,6 +43,13 @@ pub struct DatagenArgs {
     /// gains instead of perturbations of the reference (0–1; see taco_sim::datagen).
     #[arg(long)]
     closed_loop_fraction: Option<f64>,
+    /// Of each closed-loop state's --gains-per-state samples, how many (the last) label
+    /// perturbations of the gains its flight flies instead of uniform gains (issue 13).
+    #[arg(long)]
+    local_gains_per_state: Option<u64>,
+    /// σ of those perturbations, a fraction of each gain's bound width (default 0.1).
+    #[arg(long)]
+    local_gain_std: Option<f64>,
     /// The one vehicle of the dataset, a preset: crazyflie, crazyflie-rotorpy3,
     /// crazyflie-brushless or hummingbird.
     #[arg(long, conflicts_with = "airframes")]
@@ -76,6 +83,12 @@ impl DatagenArgs {
         }
         if let Some(f) = self.closed_loop_fraction {
             cfg.closed_loop_fraction = f;
+        }
+        if let Some(k) = self.local_gains_per_state {
+            cfg.local_gains_per_state = k;
+        }
+        if let Some(s) = self.local_gain_std {
+            cfg.local_gain_std = s;
         }
         if let Some(name) = &self.preset {
             cfg.vehicle = VehicleParams::preset_named(name, "--preset")?;

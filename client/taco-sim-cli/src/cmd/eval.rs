@@ -58,6 +58,11 @@ pub struct Table2Args {
     /// Oracle (Adaptive): 1 s rollouts evaluated per replan (CMA-ES budget).
     #[arg(long, default_value_t = 240, value_parser = clap::value_parser!(u64).range(12..=1_000_000))]
     oracle_adaptive_evals: u64,
+    /// Oracle (Adaptive): apply each replan's gains this long after the state they were
+    /// optimised from (ms, a multiple of 10 below 500). 0 is the paper's oracle; 50 puts it
+    /// under the same delay as TACO's replies (`--latency-ms`).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..500))]
+    oracle_adaptive_latency_ms: u32,
     /// TACO methods: fly the nominal gains instead of asking when the position error
     /// exceeds this (m; together with --envelope-vel-m-s). Default: always ask.
     #[arg(long, requires = "envelope_vel_m_s")]
@@ -219,6 +224,7 @@ fn table2(a: Table2Args) -> Result<()> {
         out,
         oracle_static_evals,
         oracle_adaptive_evals,
+        oracle_adaptive_latency_ms,
         envelope_pos_m,
         envelope_vel_m_s,
         airframe,
@@ -237,6 +243,7 @@ fn table2(a: Table2Args) -> Result<()> {
         },
         oracle_adaptive: OracleConfig {
             max_evals: oracle_adaptive_evals as usize,
+            latency_steps: latency_steps(oracle_adaptive_latency_ms)?,
             ..OracleConfig::adaptive_default(seed)
         },
         envelope: envelope_pos_m.zip(envelope_vel_m_s).map(|(p, v)| {
@@ -405,4 +412,14 @@ fn speeds(a: SpeedsArgs) -> Result<()> {
         println!("results -> {}", dir.display());
     }
     Ok(())
+}
+
+/// `--oracle-adaptive-latency-ms` in control steps: a whole number of them.
+fn latency_steps(ms: u32) -> Result<u64> {
+    let step_ms = (taco_core::layout::CONTROL_DT_S * 1e3).round() as u32;
+    anyhow::ensure!(
+        ms.is_multiple_of(step_ms),
+        "--oracle-adaptive-latency-ms: must be a multiple of the {step_ms} ms control step, got {ms}"
+    );
+    Ok(u64::from(ms / step_ms))
 }
