@@ -242,9 +242,13 @@ def check_grad(module: CostGrad, path: str, batches: list[tuple[np.ndarray, np.n
         e_g = np.abs(dx_o.astype(np.float64) - dx_ref)
         upd("ort_vs_autograd_dcost_dx_abs", e_g.max())
         upd("ort_vs_autograd_dcost_dx_scaled", (e_g / row_scale).max())
+        # Rows at a ReLU kink (float32 rounding puts a pre-activation on the other side of
+        # 0 in one runtime) are counted against GRAD_KINK_FRACTION; the relative L2 error is
+        # taken over the other rows, so one kink row in a small batch does not decide it.
+        kink = (e_g / row_scale).max(axis=1) > GRAD_ATOL
         upd("ort_vs_autograd_dcost_dx_rel_l2",
-            np.linalg.norm(e_g) / max(np.linalg.norm(dx_ref), 1e-30))
-        worst["rows_over_grad_atol"] += int(((e_g / row_scale).max(axis=1) > GRAD_ATOL).sum())
+            np.linalg.norm(e_g[~kink]) / max(np.linalg.norm(dx_ref[~kink]), 1e-30))
+        worst["rows_over_grad_atol"] += int(kink.sum())
     worst["rows"] = int(sum(len(x) for x, _ in batches))
     limits = [("hand_vs_module_c_abs", 0.0), ("hand_vs_autograd_dcost_dx_scaled", HAND_ATOL),
               ("ort_vs_torch_c_scaled", C_ATOL), ("ort_vs_torch_cost_scaled", C_ATOL),

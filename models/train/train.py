@@ -65,6 +65,10 @@ def parse_args(argv=None):
                         "the ranking loss (see --rank-loss-weight)")
     p.add_argument("--group-limit", type=int,
                    help="use only the first GROUP_LIMIT rows of each --group-data dataset")
+    p.add_argument("--group-size", type=int,
+                   help="rank within consecutive runs of this many rows instead of each "
+                        "--group-data dataset's G (it must divide every G: a run of a group "
+                        "shares its state too), so datasets of different G train together")
     p.add_argument("--rank-loss-weight", type=float, default=0.0,
                    help="weight λ of the within-state centred log-J loss on --group-data")
     p.add_argument("--listwise-loss-weight", type=float, default=0.0,
@@ -381,9 +385,14 @@ def main(argv=None) -> dict:
                                  args.horizon_steps)
                   for p in args.group_data]
         sizes = {ds.gains_per_state for ds in groups}
+        if args.group_size is not None:
+            if args.group_size < 2 or any(g % args.group_size for g in sizes):
+                raise SystemExit(f"--group-size {args.group_size}: must be >= 2 and divide "
+                                 f"every --group-data G, got {sorted(sizes)}")
+            sizes = {args.group_size}
         if len(sizes) != 1 or min(sizes) < 2:
             raise SystemExit(f"--group-data: every dataset needs the same --gains-per-state "
-                             f"G > 1, got {sorted(sizes)}")
+                             f"G > 1 (or give --group-size), got {sorted(sizes)}")
         group_g = sizes.pop()
         for ds in groups:
             if ds.samples % group_g:
