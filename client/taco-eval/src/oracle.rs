@@ -307,51 +307,46 @@ pub fn fly_adaptive(
     let n = spec.trajectories.len();
     let mut stats = vec![AdaptiveStats::default(); n];
     let mut step = 0u64;
-    // Gains found at a replan, waiting for their step (latency_steps > 0).
+    // Gains found at a replan, applied `latency_steps` later (right after it with 0).
     let mut pending: Vec<(usize, Gains)> = Vec::new();
     let out = fly_with(spec, |fleet: &mut SimFleet, _now_s| {
         let k = step;
         step += 1;
+        if k.is_multiple_of(cfg.replan_steps) {
+            let replan = k / cfg.replan_steps;
+            let jobs: Vec<(usize, VehicleState, f64, Gains)> = (0..n)
+                .filter(|&i| fleet.is_active(i))
+                .map(|i| {
+                    let sim = fleet.sim();
+                    (i, sim.state(i), sim.vehicle_time_s(i), sim.gains(i))
+                })
+                .collect();
+            let t0 = Instant::now();
+            let found: Vec<(usize, Optimum)> = jobs
+                .par_iter()
+                .map(|(i, state, t_s, start)| {
+                    let traj = &spec.trajectories[*i];
+                    let seed = problem_seed(cfg.seed, *i as u64, replan + 1);
+                    let o = minimise(cfg, seed, start, |g| {
+                        horizon_cost(&model, traj, state, *t_s, g, cfg)
+                    });
+                    (*i, o)
+                })
+                .collect();
+            let dt = t0.elapsed().as_secs_f64() / found.len().max(1) as f64;
+            for (i, o) in found {
+                pending.push((i, o.gains));
+                stats[i].replans += 1;
+                stats[i].evals += o.evals as u64;
+                stats[i].optimise_s += dt;
+            }
+        }
         if k % cfg.replan_steps == cfg.latency_steps {
             for (i, g) in pending.drain(..) {
                 if fleet.is_active(i) {
                     fleet.apply_gains(i, &g);
                 }
             }
-        }
-        if !k.is_multiple_of(cfg.replan_steps) {
-            return;
-        }
-        let replan = k / cfg.replan_steps;
-        let jobs: Vec<(usize, VehicleState, f64, Gains)> = (0..n)
-            .filter(|&i| fleet.is_active(i))
-            .map(|i| {
-                let sim = fleet.sim();
-                (i, sim.state(i), sim.vehicle_time_s(i), sim.gains(i))
-            })
-            .collect();
-        let t0 = Instant::now();
-        let found: Vec<(usize, Optimum)> = jobs
-            .par_iter()
-            .map(|(i, state, t_s, start)| {
-                let traj = &spec.trajectories[*i];
-                let seed = problem_seed(cfg.seed, *i as u64, replan + 1);
-                let o = minimise(cfg, seed, start, |g| {
-                    horizon_cost(&model, traj, state, *t_s, g, cfg)
-                });
-                (*i, o)
-            })
-            .collect();
-        let dt = t0.elapsed().as_secs_f64() / found.len().max(1) as f64;
-        for (i, o) in found {
-            if cfg.latency_steps == 0 {
-                fleet.apply_gains(i, &o.gains);
-            } else {
-                pending.push((i, o.gains));
-            }
-            stats[i].replans += 1;
-            stats[i].evals += o.evals as u64;
-            stats[i].optimise_s += dt;
         }
     });
     Ok((out, stats))

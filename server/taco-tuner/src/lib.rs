@@ -24,7 +24,6 @@ pub mod select;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 use taco_core::{FieldError, GainBounds, NUM_GAINS, NUM_MEASURES, SearchBudget, cost};
 
 use select::nominal_in;
@@ -193,18 +192,14 @@ fn check_inputs<E: std::error::Error>(
 }
 
 /// A Gaussian perturbation of `centre` (σ = `std` × each gain's bound width), clamped to the
-/// bounds; one normal draw per gain, in gain order.
+/// bounds; one normal draw per gain, in gain order (the draw datagen's local labels use too).
 fn perturb(
     centre: &[f64; NUM_GAINS],
     bounds: &GainBounds,
     std: f64,
     rng: &mut impl Rng,
 ) -> [f64; NUM_GAINS] {
-    std::array::from_fn(|k| {
-        let n: f64 = StandardNormal.sample(rng);
-        let [lo, hi] = bounds.0[k];
-        (centre[k] + n * std * bounds.width(k)).clamp(lo, hi)
-    })
+    taco_sim::datagen::perturbed_gains(centre, &bounds.0, std, rng)
 }
 
 /// Fills `x` with one row `[g | context]` per candidate; `owner[j]` is row j's query.

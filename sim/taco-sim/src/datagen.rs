@@ -51,7 +51,7 @@ use serde::{Deserialize, Serialize};
 use taco_core::layout::{
     CONTROL_DT_S, HORIZON_STEPS, LOOKAHEAD_DT_S, LOOKAHEAD_POINTS, Lookahead, OBS_DIM,
 };
-use taco_core::{AIRFRAME_DIM, Airframe, Gains, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
+use taco_core::{AIRFRAME_DIM, Airframe, Gains, NUM_GAINS, NUM_MEASURES, TRAINING_GAIN_BOUNDS};
 
 use crate::airframes::AirframeSampling;
 use crate::batch::{BatchSim, VehicleSetup, VehicleStatus};
@@ -603,15 +603,20 @@ pub fn random_gains(cfg: &DatagenConfig, rng: &mut impl Rng) -> Gains {
     Gains::from_array(std::array::from_fn(|k| uniform(rng, cfg.gain_bounds[k])))
 }
 
-/// A Gaussian perturbation of `centre` (σ = `local_gain_std` × each bound's width), clamped
-/// into `cfg.gain_bounds`; one normal draw per gain, in gain order.
-pub fn local_gains(cfg: &DatagenConfig, centre: &Gains, rng: &mut impl Rng) -> Gains {
-    let c = centre.to_array();
-    Gains::from_array(std::array::from_fn(|k| {
-        let [lo, hi] = cfg.gain_bounds[k];
+/// A Gaussian perturbation of `centre` (σ = `std` × each bound's width), clamped into
+/// `bounds`; one normal draw per gain, in gain order. The local gain labels draw with it, and so
+/// does the server's search (`taco_tuner`), so the labels are the candidates it compares.
+pub fn perturbed_gains(
+    centre: &[f64; NUM_GAINS],
+    bounds: &[[f64; 2]; NUM_GAINS],
+    std: f64,
+    rng: &mut impl Rng,
+) -> [f64; NUM_GAINS] {
+    std::array::from_fn(|k| {
+        let [lo, hi] = bounds[k];
         let n: f64 = rand_distr::StandardNormal.sample(rng);
-        (c[k] + n * cfg.local_gain_std * (hi - lo)).clamp(lo, hi)
-    }))
+        (centre[k] + n * std * (hi - lo)).clamp(lo, hi)
+    })
 }
 
 /// Replaces the perturbed states of the block's closed-loop sample states (module docs) by the
@@ -755,7 +760,13 @@ fn apply_closed_loop<P: GainPolicy>(
             s.setup.state = *st;
             s.setup.t0_s = *at_step as f64 * cfg.dt_s;
             if i % cfg.gains_per_state >= local_from {
-                s.setup.gains = local_gains(cfg, flown, &mut stream(cfg.seed, LOCAL_GAIN_SALT, i));
+                let rng = &mut stream(cfg.seed, LOCAL_GAIN_SALT, i);
+                s.setup.gains = Gains::from_array(perturbed_gains(
+                    &flown.to_array(),
+                    &cfg.gain_bounds,
+                    cfg.local_gain_std,
+                    rng,
+                ));
             }
         }
     }
