@@ -17,6 +17,11 @@ candidate that crashes within the horizon, per λ:
 With `--mirror-average` it adds the ranking of the mean prediction over the input's four mirror
 images (`mirror_average`): the X quadrotor's flights are mirror-symmetric, so the gap to the
 plain ranking is what the model's own asymmetry costs (docs/results.md, "Mirror symmetry").
+
+A set with local gain labels (its config's `local_gains_per_state` L > 0: the last L candidates
+of each state perturb the gains its flight flew there) also gets `local` and `uniform`: the
+ranking among those L candidates and among the others, as the proposal search compares
+candidates close together (docs/results.md, "Local gain labels").
 """
 from __future__ import annotations
 
@@ -39,6 +44,20 @@ def predict(onnx_path: str, x: np.ndarray, batch: int = 65536) -> np.ndarray:
     name = sess.get_inputs()[0].name
     return np.concatenate([sess.run(None, {name: x[i:i + batch]})[0]
                            for i in range(0, len(x), batch)])
+
+
+def split_local(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray, group: int,
+                local: int, w) -> dict:
+    """Ranking among each state's last `local` candidates (`local`) and its first
+    `group - local` (`uniform`), each a ranking set of its own."""
+    s = np.arange(len(pred)).reshape(-1, group)
+    out = {}
+    for name, idx in (("uniform", s[:, :group - local]), ("local", s[:, group - local:])):
+        if idx.shape[1] >= 2:
+            idx = idx.reshape(-1)
+            out[name] = M.ranking_metrics(pred[idx], measures[idx], crashed[idx],
+                                          group - local if name == "uniform" else local, w)
+    return out
 
 
 def variant_of(meta: dict) -> str:
@@ -87,6 +106,9 @@ def main() -> None:
     pred = predict(onnx, ds.x)
     w = meta["default_cost_weights"]
     out = M.ranking_metrics(pred, ds.measures, ds.crashed, group, w)
+    local = int(ds.manifest["config"].get("local_gains_per_state", 0))
+    if 0 < local < group:
+        out.update(split_local(pred, ds.measures, ds.crashed, group, local, w))
     if args.mirror_average:
         assert D.MIRRORS[0] == (1.0, 1.0)  # the identity: `pred` itself
         mean = np.mean([pred] + [predict(onnx, D.mirrored(ds.x, sx, sy))

@@ -67,6 +67,29 @@ def test_rank_onnx_reads_a_guard_by_its_layout():
         named({"name": "x", "input_layout": ["kp_x"]})
 
 
+def test_split_local_ranks_each_part_as_its_own_set():
+    from .metrics import ranking_metrics
+    from .rank_onnx import split_local
+    rng = np.random.default_rng(0)
+    group, local, states = 6, 4, 5
+    meas = rng.uniform(0.1, 1.0, (group * states, 8))
+    crashed = np.zeros(group * states, dtype=bool)
+    pred = meas + rng.normal(0, 0.1, meas.shape)
+    # the uniform part is ranked perfectly, the local part in reverse
+    for s in range(states):
+        loc = slice(s * group + group - local, (s + 1) * group)
+        pred[loc] = meas[loc][::-1]
+        pred[s * group:s * group + group - local] = meas[s * group:s * group + group - local]
+    w = [1.0] + [0.0] * 7
+    out = split_local(pred, meas, crashed, group, local, w)
+    assert out["uniform"]["spearman_mean"] == pytest.approx(1.0)
+    assert out["uniform"]["candidates_per_state"] == group - local
+    idx = np.concatenate([np.arange(s * group + group - local, (s + 1) * group)
+                          for s in range(states)])
+    assert out["local"] == ranking_metrics(pred[idx], meas[idx], crashed[idx], local, w)
+    assert out["local"]["candidates_per_state"] == local
+
+
 def test_selection_safety_counts_crashing_choices_on_mixed_states():
     from .metrics import selection_safety
     w = [1.0] + [0.0] * 7
