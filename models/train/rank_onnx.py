@@ -53,10 +53,10 @@ def split_local(pred: np.ndarray, measures: np.ndarray, crashed: np.ndarray, gro
     s = np.arange(len(pred)).reshape(-1, group)
     out = {}
     for name, idx in (("uniform", s[:, :group - local]), ("local", s[:, group - local:])):
-        if idx.shape[1] >= 2:
+        k = idx.shape[1]
+        if k >= 2:
             idx = idx.reshape(-1)
-            out[name] = M.ranking_metrics(pred[idx], measures[idx], crashed[idx],
-                                          group - local if name == "uniform" else local, w)
+            out[name] = M.ranking_metrics(pred[idx], measures[idx], crashed[idx], k, w)
     return out
 
 

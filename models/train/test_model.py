@@ -74,12 +74,11 @@ def test_split_local_ranks_each_part_as_its_own_set():
     group, local, states = 6, 4, 5
     meas = rng.uniform(0.1, 1.0, (group * states, 8))
     crashed = np.zeros(group * states, dtype=bool)
-    pred = meas + rng.normal(0, 0.1, meas.shape)
-    # the uniform part is ranked perfectly, the local part in reverse
+    # the uniform part is ranked perfectly, the local part by its rows in reverse order
+    pred = meas.copy()
     for s in range(states):
         loc = slice(s * group + group - local, (s + 1) * group)
         pred[loc] = meas[loc][::-1]
-        pred[s * group:s * group + group - local] = meas[s * group:s * group + group - local]
     w = [1.0] + [0.0] * 7
     out = split_local(pred, meas, crashed, group, local, w)
     assert out["uniform"]["spearman_mean"] == pytest.approx(1.0)
