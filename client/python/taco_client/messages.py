@@ -314,12 +314,20 @@ def prediction_row(
 
 
 def tune_request(
-    sequence: int, query: pb.VehicleQuery, budget: Any = None, seed: int | None = None
+    sequence: int,
+    query: pb.VehicleQuery,
+    budget: Any = None,
+    seed: int | None = None,
+    deadline_ms: int | None = None,
 ) -> pb.TuneStreamRequest:
-    """One TuneStream message; ``sequence`` is echoed back in its answer."""
+    """One TuneStream message; ``sequence`` is echoed back in its answer. With
+    ``deadline_ms`` (1 to 60 000) the server answers within that many milliseconds of receiving
+    it or refuses it in band (RESOURCE_EXHAUSTED when shed) instead of answering late."""
     r = pb.TuneStreamRequest(sequence=sequence, query=query)
     if budget is not None:
         r.budget.CopyFrom(_budget(budget))
     if seed is not None:
         r.seed = seed
+    if deadline_ms is not None:
+        r.deadline_ms = deadline_ms
     return r

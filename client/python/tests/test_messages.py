@@ -74,6 +74,8 @@ def test_pieces_and_stream_requests():
     r = tune_request(7, vehicle_query("a", state(), lookahead=[[0, 0, 0]] * 21), seed=3)
     assert (r.sequence, r.seed, r.HasField("budget")) == (7, 3, False)
     assert not tune_request(8, r.query).HasField("seed")
+    assert not tune_request(8, r.query).HasField("deadline_ms")
+    assert tune_request(9, r.query, deadline_ms=500).deadline_ms == 500
 
 
 

@@ -366,6 +366,8 @@ def test_tune_stream(client, info):
             seed=2,
         ),
         tune_request(103, query("cf1", 0.2, weights=CUSTOM_WEIGHTS), budget=SMALL_BUDGET, seed=3),
+        tune_request(104, query("cf1", 0.1), budget=SMALL_BUDGET, seed=1, deadline_ms=0),
+        tune_request(105, query("cf1", 0.1), budget=SMALL_BUDGET, seed=1, deadline_ms=60_000),
     ]
     # Ground-station style: each message is sent only after the previous one was answered.
     outbox: queue.Queue = queue.Queue()
@@ -385,8 +387,17 @@ def test_tune_stream(client, info):
     finally:
         outbox.put(None)
         call.cancel()
-    assert [a.sequence for a in answers] == [100, 101, 102, 103]
-    assert [a.WhichOneof("result") for a in answers] == ["choice", "error", "choice", "choice"]
+    assert [a.sequence for a in answers] == [100, 101, 102, 103, 104, 105]
+    assert [a.WhichOneof("result") for a in answers] == [
+        "choice",
+        "error",
+        "choice",
+        "choice",
+        "error",
+        "choice",
+    ]
+    assert (answers[4].error.code, answers[4].error.field) == ("INVALID_ARGUMENT", "deadline_ms")
+    assert answers[5].choice == answers[0].choice  # a deadline it can keep changes nothing
     err = answers[1].error
     assert err.code == "INVALID_ARGUMENT", err
     assert "lookahead" in err.field, err

@@ -288,14 +288,24 @@ pub struct StreamAnswer {
 }
 
 impl TuneStreamClient {
-    /// Sends one request (`query` from [`query_to_pb`]) with the client's budget.
-    pub async fn send(&self, sequence: u64, query: pb::VehicleQuery) -> Result<(), CallError> {
+    /// Sends one request (`query` from [`query_to_pb`]) with the client's budget; with a
+    /// `deadline`, the server answers within it or refuses the message in band
+    /// (RESOURCE_EXHAUSTED when shed, DEADLINE_EXCEEDED when it passed) instead of answering
+    /// late. It is sent in whole milliseconds, at least 1.
+    pub async fn send(
+        &self,
+        sequence: u64,
+        query: pb::VehicleQuery,
+        deadline: Option<Duration>,
+    ) -> Result<(), CallError> {
+        let deadline_ms = deadline.map(|d| u32::try_from(d.as_millis()).unwrap_or(u32::MAX).max(1));
         self.tx
             .send(pb::TuneStreamRequest {
                 sequence,
                 query: Some(query),
                 budget: self.budget,
                 seed: None,
+                deadline_ms,
             })
             .await
             .map_err(|_| CallError::Status(tonic::Status::unavailable("the stream is closed")))

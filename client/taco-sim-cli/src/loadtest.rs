@@ -9,7 +9,9 @@
 //!
 //! With `streams`, each vehicle opens one TuneStream for the whole test and sends its requests
 //! through it; a stream carries one request at a time, so a tick whose previous request is
-//! still unanswered is skipped (counted), and an answer later than the deadline is a miss.
+//! still unanswered is skipped (counted), and an answer later than the deadline is a miss. Each
+//! message carries the deadline (`deadline_ms`), so the server sheds in band
+//! (RESOURCE_EXHAUSTED) what it cannot answer in time instead of answering late.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -196,7 +198,7 @@ async fn stream_vehicle(tuner: GrpcTuner, v: usize, pool: &QueryPool, s: Schedul
                 rec.lag_ms.push(((sent - at).as_secs_f64() * 1e3) as f32);
                 let q = query_to_pb(&id, pool.get(v, k - 1), current, None);
                 rec.sent += 1;
-                if let Err(e) = stream.send(k - 1, q).await {
+                if let Err(e) = stream.send(k - 1, q, Some(s.deadline)).await {
                     rec.streams.broken += 1;
                     fail(&mut rec, e.code());
                     break;
@@ -227,7 +229,13 @@ async fn stream_vehicle(tuner: GrpcTuner, v: usize, pool: &QueryPool, s: Schedul
                             rec.compute_ms.push(compute_ms as f32);
                             current = Some(g);
                         }
-                        Err((code, _)) => fail(&mut rec, code),
+                        Err((code, _)) => {
+                            // The server's in-band DEADLINE_EXCEEDED is a miss as in unary mode.
+                            if code == tonic::Code::DeadlineExceeded {
+                                rec.timeouts += 1;
+                            }
+                            fail(&mut rec, code);
+                        }
                     }
                 }
                 Ok(None) => {

@@ -7,9 +7,12 @@
 //! bounded. Jobs whose caller went away (deadline passed, client cancelled) are dropped
 //! before they reach the predictor. Batches are deadline-aware: jobs are taken newest
 //! first, and a job joins a batch only while the batch is predicted (from the measured
-//! time per predictor row) to finish before every member's `grpc-timeout` deadline; a job that
-//! cannot make its deadline even alone fails at once with DEADLINE_EXCEEDED instead of holding
-//! the engine — so under overload the engine spends its time on answers that arrive in time.
+//! time per predictor row) to finish before every member's deadline (`grpc-timeout`, or a
+//! TuneStream message's `deadline_ms`). A job that cannot make its deadline, alone now or after
+//! the batch being started, is refused at once instead of holding the engine: shed with
+//! RESOURCE_EXHAUSTED when the queue made it late, DEADLINE_EXCEEDED when its deadline is
+//! shorter than its own work or passed in the queue — so under overload the engine spends its
+//! time on answers that arrive in time, and a refused caller learns before its deadline.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -113,6 +116,54 @@ struct Waiting {
     deadline: Option<Instant>,
     _permit: OwnedSemaphorePermit,
     rows: usize,
+}
+
+impl Waiting {
+    /// Refuses a job that cannot finish before its deadline `d` when its work would end
+    /// `work_until` from now (`cost` estimates its own work). If the deadline would have held had the job started the moment it
+    /// arrived, the queue made it late: the server sheds it (RESOURCE_EXHAUSTED, "retry
+    /// later", the overload answer). Otherwise its deadline is shorter than its own work and it
+    /// fails with DEADLINE_EXCEEDED.
+    fn refuse(self, cost: &RowCost, work_until: Duration, d: Instant) {
+        let e = refusal(
+            self.arrived,
+            cost.time(self.rows),
+            work_until,
+            d,
+            Instant::now(),
+        );
+        metrics::dropped(match e {
+            ServerError::Overloaded(_) => "shed",
+            _ => "deadline",
+        });
+        drop(self.reply.send(Err(e)));
+    }
+}
+
+/// [`Waiting::refuse`]'s verdict at `now` on a job that arrived at `arrived`, needs `own_work`
+/// alone and would end `work_until` from now, past its deadline `d` (pure, for the tests).
+fn refusal(
+    arrived: Instant,
+    own_work: Duration,
+    work_until: Duration,
+    d: Instant,
+    now: Instant,
+) -> ServerError {
+    let queued_ms = now.saturating_duration_since(arrived).as_secs_f64() * 1e3;
+    let left_ms = d.saturating_duration_since(now).as_secs_f64() * 1e3;
+    if arrived + own_work <= d {
+        ServerError::Overloaded(format!(
+            "shed: after {queued_ms:.1} ms in the queue, about {:.1} ms of work would end past \
+             its deadline ({left_ms:.1} ms left)",
+            work_until.as_secs_f64() * 1e3
+        ))
+    } else {
+        ServerError::DeadlineExceeded(format!(
+            "its deadline ({left_ms:.1} ms left after {queued_ms:.1} ms queued) is shorter than \
+             its own work (about {:.1} ms)",
+            own_work.as_secs_f64() * 1e3
+        ))
+    }
 }
 
 /// Running estimate of the engine's seconds per predictor row (exponential average over
@@ -250,12 +301,8 @@ fn run_optimize(
         if let Some(d) = w.deadline
             && now + cost.time(w.rows) > d
         {
-            metrics::dropped("deadline");
-            let _ = w.reply.send(Err(ServerError::DeadlineExceeded(format!(
-                "it cannot finish within its deadline: {:.1} ms queued, about {:.1} ms of work",
-                w.arrived.elapsed().as_secs_f64() * 1e3,
-                cost.time(w.rows).as_secs_f64() * 1e3
-            ))));
+            let until = cost.time(w.rows);
+            w.refuse(cost, until, d);
             continue;
         }
         let finish = now + cost.time(rows + w.rows);
@@ -274,7 +321,20 @@ fn run_optimize(
             keep.push(w);
         }
     }
-    *waiting = keep;
+    // A job left for a later batch starts after this one at the earliest: shed it now if it
+    // cannot finish in time even then, so its caller learns at once instead of at its deadline.
+    let after = now + cost.time(rows);
+    *waiting = keep
+        .into_iter()
+        .filter_map(|w| match w.deadline {
+            Some(d) if after + cost.time(w.rows) > d => {
+                let until = cost.time(rows + w.rows);
+                w.refuse(cost, until, d);
+                None
+            }
+            _ => Some(w),
+        })
+        .collect();
     if chosen.is_empty() {
         return;
     }
@@ -386,6 +446,27 @@ mod tests {
             std::thread::sleep(Duration::from_millis(10));
         }
         assert_eq!(permits.available_permits(), 8);
+    }
+
+    #[test]
+    fn late_by_the_queue_is_shed_late_by_its_own_work_is_a_deadline() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        // 10 ms of work, a 500 ms deadline, 495 ms spent queued: the queue made it late.
+        let e = refusal(t0, ms(10), ms(10), t0 + ms(500), t0 + ms(495));
+        assert!(matches!(e, ServerError::Overloaded(_)), "{e}");
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(
+            e.to_string().contains("shed: after 495.0 ms in the queue"),
+            "{e}"
+        );
+        // Left for a later batch at once: 30 ms of batch ahead of it would end past the deadline.
+        let e = refusal(t0, ms(10), ms(40), t0 + ms(30), t0);
+        assert!(matches!(e, ServerError::Overloaded(_)), "{e}");
+        // Its own 600 ms of work cannot fit a 500 ms deadline even with an empty queue.
+        let e = refusal(t0, ms(600), ms(600), t0 + ms(500), t0 + ms(1));
+        assert!(matches!(e, ServerError::DeadlineExceeded(_)), "{e}");
+        assert!(e.to_string().contains("shorter than its own work"), "{e}");
     }
 
     #[test]

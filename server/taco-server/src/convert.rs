@@ -118,20 +118,23 @@ fn choice_to_pb(c: GainChoice) -> pb::GainChoice {
 pub fn stream_request(
     msg: pb::TuneStreamRequest,
     _limits: &Limits,
-) -> Result<OptimizeRequest, FieldError> {
+) -> Result<(OptimizeRequest, Option<Duration>), FieldError> {
     let pb::TuneStreamRequest {
         sequence: _,
         query,
         budget,
         seed,
+        deadline_ms,
     } = msg;
+    let deadline = taco_tuner::api::stream_deadline(deadline_ms)?;
     let query = query.ok_or_else(|| FieldError::new("query", "required"))?;
     let vehicle = vehicle_query_from_pb(query).map_err(|e| e.under("query"))?;
-    Ok(OptimizeRequest {
+    let req = OptimizeRequest {
         vehicles: vec![vehicle],
         budget: budget_from_pb(budget)?,
         seed,
-    })
+    };
+    Ok((req, deadline))
 }
 
 pub fn stream_response(

@@ -6,8 +6,9 @@
 //! - `taco_batch_requests` / `taco_batch_rows` — OptimizeGains requests and candidate rows per
 //!   round of one coalesced batch (histograms);
 //! - `taco_queue_depth` — jobs waiting for the engine (gauge);
-//! - `taco_jobs_dropped_total{reason}` — jobs skipped because their caller left or their
-//!   deadline passed;
+//! - `taco_jobs_dropped_total{reason}` — jobs skipped because their caller left
+//!   (`cancelled`), the queue would have made them late (`shed`, answered RESOURCE_EXHAUSTED) or
+//!   their deadline passed or is shorter than their work (`deadline`);
 //! - `taco_streams_open` — open TuneStream streams (gauge);
 //! - `taco_answers_total{selection, answer}` — OptimizeGains/TuneStream answers by selection
 //!   rule and by the candidate that answered (search, current_gains, nominal_gains).
@@ -67,7 +68,7 @@ fn describe() {
     metrics::describe_gauge!("taco_queue_depth", "Jobs waiting for the engine thread");
     metrics::describe_counter!(
         "taco_jobs_dropped_total",
-        "Jobs skipped before reaching the predictor (caller gone, deadline passed)"
+        "Jobs skipped before reaching the predictor (cancelled: caller gone; shed: the queue would make it late; deadline: passed or shorter than its work)"
     );
     metrics::describe_gauge!("taco_streams_open", "Open TuneStream streams");
     metrics::describe_counter!(

@@ -210,11 +210,12 @@ impl TunerService {
         let arrived = Instant::now();
         let sequence = msg.sequence;
         let result = async {
-            let req = convert::stream_request(msg, &self.limits)?;
+            let (req, deadline) = convert::stream_request(msg, &self.limits)?;
             let model = self.route(req.vehicles.iter().map(|v| v.airframe.as_ref()), |_| {
                 "query.airframe".to_string()
             })?;
-            self.run(model, arrived, None, |tx| Job::Optimize(req, tx))
+            let deadline = deadline.map(|d| arrived + d);
+            self.run(model, arrived, deadline, |tx| Job::Optimize(req, tx))
                 .await
         }
         .await;

@@ -187,6 +187,7 @@ fn stream_msg(seq: u64, offset: f64) -> pb::TuneStreamRequest {
         query: Some(query("cf", offset)),
         budget: Some(small_budget()),
         seed: Some(9),
+        deadline_ms: None,
     }
 }
 
@@ -208,6 +209,14 @@ async fn tune_stream_answers_in_order_with_in_band_errors() {
             sequence: 4,
             ..Default::default()
         },
+        pb::TuneStreamRequest {
+            deadline_ms: Some(0),
+            ..stream_msg(5, 0.2)
+        },
+        pb::TuneStreamRequest {
+            deadline_ms: Some(60_000),
+            ..stream_msg(6, 0.2)
+        },
     ];
     let mut answers = c
         .tune_stream(tokio_stream::iter(msgs))
@@ -224,7 +233,7 @@ async fn tune_stream_answers_in_order_with_in_band_errors() {
     // The stream ended after the client closed its side and every message was answered.
     assert_eq!(
         got.iter().map(|a| a.sequence).collect::<Vec<_>>(),
-        [1, 2, 3, 4]
+        [1, 2, 3, 4, 5, 6]
     );
     use pb::tune_stream_response::Result as R;
     let choice = |a: &pb::TuneStreamResponse| match &a.result {
@@ -239,6 +248,13 @@ async fn tune_stream_answers_in_order_with_in_band_errors() {
     assert_eq!(e.code, "INVALID_ARGUMENT");
     assert_eq!(e.field, "query.lookahead.relative_position_m");
     assert_eq!(error(&got[3]).field, "query");
+    let e = error(&got[4]);
+    assert_eq!(
+        (e.code.as_str(), e.field.as_str()),
+        ("INVALID_ARGUMENT", "deadline_ms")
+    );
+    // A deadline the server can keep changes nothing in the answer.
+    assert_eq!(choice(&got[5]), choice(&got[2]));
     // A stream answer equals the unary answer to the same question.
     let unary = c
         .optimize_gains(pb::OptimizeGainsRequest {

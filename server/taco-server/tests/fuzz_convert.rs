@@ -119,6 +119,7 @@ fn stream() -> pb::TuneStreamRequest {
         query: Some(trajectory_query()),
         budget: Some(budget()),
         seed: None,
+        deadline_ms: Some(500),
     }
 }
 
@@ -138,7 +139,7 @@ const ADAPT_FIELDS: &[&str] = &[
     "budget",
     "seed",
 ];
-const STREAM_FIELDS: &[&str] = &["query", "budget", "seed"];
+const STREAM_FIELDS: &[&str] = &["query", "budget", "seed", "deadline_ms"];
 
 /// The conversion's verdict on `e` as a client sees it, checked.
 fn check_error(e: FieldError, fields: &[&str]) -> Result<(), TestCaseError> {

@@ -38,6 +38,25 @@ impl Default for Limits {
     }
 }
 
+/// Most milliseconds a TuneStream message's `deadline_ms` may ask for (a minute: far beyond
+/// any replanning period, so a larger value is a unit mistake).
+pub const MAX_STREAM_DEADLINE_MS: u32 = 60_000;
+
+/// A TuneStream message's `deadline_ms` (absent: no deadline) as a duration, or
+/// INVALID_ARGUMENT `deadline_ms` outside 1 ..= [`MAX_STREAM_DEADLINE_MS`].
+pub fn stream_deadline(deadline_ms: Option<u32>) -> Result<Option<Duration>, FieldError> {
+    match deadline_ms {
+        None => Ok(None),
+        Some(ms @ 1..=MAX_STREAM_DEADLINE_MS) => Ok(Some(Duration::from_millis(u64::from(ms)))),
+        Some(ms) => Err(FieldError::new(
+            "deadline_ms",
+            format!(
+                "{ms} ms is outside 1 ..= {MAX_STREAM_DEADLINE_MS} ms (leave it out for no deadline)"
+            ),
+        )),
+    }
+}
+
 fn count_check(n: usize, max: usize, field: &str, what: &str) -> Result<(), FieldError> {
     if n == 0 {
         Err(FieldError::new(
@@ -296,4 +315,24 @@ pub struct SearchModeInfo {
     pub screen_model: String,
     /// Proposal: the proposal model (name and heads); empty otherwise.
     pub proposal_model: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stream_deadlines_within_bounds_others_name_the_field() {
+        assert_eq!(stream_deadline(None), Ok(None));
+        assert_eq!(stream_deadline(Some(1)), Ok(Some(Duration::from_millis(1))));
+        assert_eq!(
+            stream_deadline(Some(MAX_STREAM_DEADLINE_MS)),
+            Ok(Some(Duration::from_secs(60)))
+        );
+        for bad in [0, MAX_STREAM_DEADLINE_MS + 1, u32::MAX] {
+            let e = stream_deadline(Some(bad)).unwrap_err();
+            assert_eq!(e.field, "deadline_ms");
+            assert!(e.msg.contains(&bad.to_string()), "{e}");
+        }
+    }
 }

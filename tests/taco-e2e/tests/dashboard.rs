@@ -219,6 +219,7 @@ async fn every_metric_the_dashboard_queries_is_exported() {
         query: Some(query("stream", 0.0)),
         budget: Some(small_budget()),
         seed: Some(2),
+        deadline_ms: None,
     })
     .await
     .unwrap();
