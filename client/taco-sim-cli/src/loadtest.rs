@@ -99,6 +99,9 @@ pub struct LoadtestReport {
     /// Requests without a reply before their deadline: client timeouts (counted as
     /// DeadlineExceeded), DEADLINE_EXCEEDED and CANCELLED (the server's grpc-timeout) answers.
     pub deadline_misses: u64,
+    /// The deadline misses whose answer did arrive, after the deadline (TuneStream only: a
+    /// unary call is cancelled at its deadline). The rest got no answer or DEADLINE_EXCEEDED.
+    pub late_answers: u64,
     /// Failed requests by gRPC code name (deadline misses included as DeadlineExceeded).
     pub errors_by_code: BTreeMap<String, u64>,
     /// Round trip of the successful requests, ms.
@@ -133,6 +136,7 @@ struct Record {
     sent: u64,
     ok: u64,
     timeouts: u64,
+    late: u64,
     codes: [u64; CODES],
     latency_ms: Vec<f32>,
     compute_ms: Vec<f32>,
@@ -221,6 +225,7 @@ async fn stream_vehicle(tuner: GrpcTuner, v: usize, pool: &QueryPool, s: Schedul
                     match a.result {
                         _ if lat > s.deadline => {
                             rec.timeouts += 1;
+                            rec.late += 1;
                             fail(&mut rec, tonic::Code::DeadlineExceeded);
                         }
                         Ok((g, compute_ms)) => {
@@ -352,6 +357,7 @@ pub async fn loadtest(
         all.sent += r.sent;
         all.ok += r.ok;
         all.timeouts += r.timeouts;
+        all.late += r.late;
         for (a, b) in all.codes.iter_mut().zip(r.codes) {
             *a += b;
         }
@@ -378,6 +384,7 @@ pub async fn loadtest(
         sent_rps: all.sent as f64 / cfg.duration_s,
         achieved_rps: all.ok as f64 / cfg.duration_s,
         deadline_misses: all.timeouts,
+        late_answers: all.late,
         errors_by_code: all
             .codes
             .iter()
@@ -411,13 +418,15 @@ impl std::fmt::Display for LoadtestReport {
         )?;
         writeln!(
             f,
-            "sent {} ({:.1} req/s), ok {} ({:.1} req/s achieved), deadline misses {} ({:.2}%)",
+            "sent {} ({:.1} req/s), ok {} ({:.1} req/s achieved), deadline misses {} ({:.2}%; {} \
+             answered late)",
             self.sent,
             self.sent_rps,
             self.ok,
             self.achieved_rps,
             self.deadline_misses,
-            100.0 * self.deadline_misses as f64 / self.sent.max(1) as f64
+            100.0 * self.deadline_misses as f64 / self.sent.max(1) as f64,
+            self.late_answers
         )?;
         if self.errors_by_code.is_empty() {
             writeln!(f, "errors: none")?;
