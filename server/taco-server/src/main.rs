@@ -102,6 +102,12 @@ struct Args {
     /// may take longer. Larger: fewer, bigger forward passes; smaller: lower latency.
     #[arg(long, env = "TACO_MAX_BATCH_MS", default_value_t = ServeConfig::default().max_batch_time.as_secs_f64() * 1e3)]
     max_batch_ms: f64,
+    /// Milliseconds kept free before each request's deadline (grpc-timeout, a TuneStream
+    /// message's deadline_ms) for the answer's way back, at most a tenth of the deadline: the
+    /// engine plans each job to finish that long before its deadline and sheds
+    /// (RESOURCE_EXHAUSTED) what cannot. 0 to 1 000.
+    #[arg(long, env = "TACO_DEADLINE_MARGIN_MS", default_value_t = ServeConfig::default().deadline_margin.as_secs_f64() * 1e3)]
+    deadline_margin_ms: f64,
     /// Pieces of an AdaptTrajectory trajectory.
     #[arg(long, default_value_t = Limits::default().max_trajectory_pieces)]
     max_trajectory_pieces: usize,
@@ -388,6 +394,10 @@ fn main() -> ExitCode {
         eprintln!("taco-server: --max-batch-ms must be a finite number >= 0");
         return ExitCode::from(2);
     }
+    if !(args.deadline_margin_ms.is_finite() && (0.0..=1000.0).contains(&args.deadline_margin_ms)) {
+        eprintln!("taco-server: --deadline-margin-ms must be a finite number in [0, 1000]");
+        return ExitCode::from(2);
+    }
     let config = EngineConfig {
         limits: Limits {
             max_vehicles: args.max_vehicles,
@@ -469,6 +479,7 @@ fn main() -> ExitCode {
         max_pending: args.max_pending,
         shutdown_grace: Duration::from_secs_f64(args.shutdown_grace_s),
         max_batch_time: Duration::from_secs_f64(args.max_batch_ms / 1e3),
+        deadline_margin: Duration::from_secs_f64(args.deadline_margin_ms / 1e3),
         tls,
         auth_token,
     };

@@ -44,6 +44,10 @@ pub struct ServeConfig {
     pub shutdown_grace: Duration,
     /// Predicted work of one coalesced batch (dynamic batching trades latency for passes).
     pub max_batch_time: Duration,
+    /// Time kept free before each request's deadline for the answer's way back to the client
+    /// (at most a tenth of the deadline): the batcher plans every job to finish this long
+    /// before its deadline and sheds what cannot.
+    pub deadline_margin: Duration,
     /// Serve TLS instead of plaintext.
     pub tls: Option<TlsPem>,
     /// Require `authorization: Bearer <token>` on GainTuner calls (health and reflection stay
@@ -57,6 +61,7 @@ impl Default for ServeConfig {
             max_pending: 256,
             shutdown_grace: Duration::from_secs(10),
             max_batch_time: Duration::from_millis(20),
+            deadline_margin: Duration::from_millis(25),
             tls: None,
             auth_token: None,
         }
@@ -125,8 +130,13 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let tuner = TunerService::new(engines, config.max_pending.max(1), config.max_batch_time)
-        .map_err(ServeError::Engine)?;
+    let tuner = TunerService::new(
+        engines,
+        config.max_pending.max(1),
+        config.max_batch_time,
+        config.deadline_margin,
+    )
+    .map_err(ServeError::Engine)?;
     let auth = BearerAuth::new(config.auth_token.as_deref());
     let flag = tuner.shutdown_flag();
     health.set_serving::<GainTunerServer<TunerService>>().await;

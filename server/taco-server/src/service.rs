@@ -64,6 +64,7 @@ pub struct TunerService {
     info: Arc<pb::ModelInfo>,
     pending: Arc<Semaphore>,
     max_pending: usize,
+    deadline_margin: Duration,
     shutdown: Arc<ShutdownFlag>,
 }
 
@@ -77,22 +78,30 @@ struct Hosted {
     airframes: AirframeInfo,
 }
 
-/// The deadline a client set with `grpc-timeout`, if any.
-fn deadline(md: &MetadataMap, arrived: Instant) -> Option<Instant> {
+/// The time a client set with `grpc-timeout`, if any.
+fn grpc_timeout(md: &MetadataMap) -> Option<Duration> {
     md.get("grpc-timeout")
         .and_then(|v| v.to_str().ok())
         .and_then(parse_grpc_timeout)
-        .map(|d| arrived + d)
+}
+
+/// The instant the engine must finish a job that arrived at `arrived` with `timeout` to
+/// answer: `margin` (at most a tenth of `timeout`) before the client's deadline, for the
+/// answer's way back.
+fn finish_by(arrived: Instant, timeout: Duration, margin: Duration) -> Instant {
+    arrived + timeout - margin.min(timeout / 10)
 }
 
 impl TunerService {
     /// `engines`: the hosted models in routing order (at least one; the first one's limits
     /// apply). `max_pending`: requests queued or running at once, all models together; more
     /// get RESOURCE_EXHAUSTED. `max_batch_time`: predicted work of one coalesced batch.
+    /// `deadline_margin`: time kept free before each deadline ([`crate::ServeConfig`]).
     pub fn new(
         engines: Vec<Engine>,
         max_pending: usize,
         max_batch_time: Duration,
+        deadline_margin: Duration,
     ) -> std::io::Result<Self> {
         let first = engines.first().ok_or_else(|| {
             std::io::Error::new(std::io::ErrorKind::InvalidInput, "no model to serve")
@@ -124,6 +133,7 @@ impl TunerService {
             info: Arc::new(info),
             pending: Arc::new(Semaphore::new(max_pending)),
             max_pending,
+            deadline_margin,
             shutdown: Arc::default(),
         })
     }
@@ -177,6 +187,12 @@ impl TunerService {
         ))
     }
 
+    /// When the engine must finish a job that arrived at `arrived` with this `timeout`
+    /// (`None`: no deadline).
+    fn deadline(&self, timeout: Option<Duration>, arrived: Instant) -> Option<Instant> {
+        timeout.map(|t| finish_by(arrived, t, self.deadline_margin))
+    }
+
     /// Queues a job built by `make` on `model`'s engine and waits for its answer and queue
     /// time.
     async fn run<T>(
@@ -214,7 +230,7 @@ impl TunerService {
             let model = self.route(req.vehicles.iter().map(|v| v.airframe.as_ref()), |_| {
                 "query.airframe".to_string()
             })?;
-            let deadline = deadline.map(|d| arrived + d);
+            let deadline = self.deadline(deadline, arrived);
             self.run(model, arrived, deadline, |tx| Job::Optimize(req, tx))
                 .await
         }
@@ -258,7 +274,7 @@ impl GainTuner for TunerService {
         request: Request<pb::OptimizeGainsRequest>,
     ) -> Result<Response<pb::OptimizeGainsResponse>, Status> {
         let arrived = Instant::now();
-        let deadline = deadline(request.metadata(), arrived);
+        let deadline = self.deadline(grpc_timeout(request.metadata()), arrived);
         let r = async {
             let req = convert::optimize_request(request.into_inner(), &self.limits)?;
             let model = self.route(req.vehicles.iter().map(|v| v.airframe.as_ref()), |i| {
@@ -278,7 +294,7 @@ impl GainTuner for TunerService {
         request: Request<pb::PredictPerformanceRequest>,
     ) -> Result<Response<pb::PredictPerformanceResponse>, Status> {
         let arrived = Instant::now();
-        let deadline = deadline(request.metadata(), arrived);
+        let deadline = self.deadline(grpc_timeout(request.metadata()), arrived);
         let r = async {
             let rows = convert::predict_request(request.into_inner(), &self.limits)?;
             let model = self.route(rows.iter().map(|r| r.query.airframe.as_ref()), |i| {
@@ -306,7 +322,7 @@ impl GainTuner for TunerService {
         request: Request<pb::AdaptTrajectoryRequest>,
     ) -> Result<Response<pb::AdaptTrajectoryResponse>, Status> {
         let arrived = Instant::now();
-        let deadline = deadline(request.metadata(), arrived);
+        let deadline = self.deadline(grpc_timeout(request.metadata()), arrived);
         let r = async {
             let req = convert::adapt_request(request.into_inner(), &self.limits)?;
             // Trajectory adaptation is for the first model (the Crazyflie's, with a gradient).
@@ -360,5 +376,21 @@ impl GainTuner for TunerService {
             metrics::stream_closed();
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_engine_finishes_a_margin_before_the_deadline_at_most_a_tenth_of_it() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        assert_eq!(finish_by(t0, ms(500), ms(25)), t0 + ms(475));
+        // A short deadline keeps nine tenths of itself for the work.
+        assert_eq!(finish_by(t0, ms(100), ms(25)), t0 + ms(90));
+        assert_eq!(finish_by(t0, ms(500), Duration::ZERO), t0 + ms(500));
+        assert_eq!(finish_by(t0, Duration::ZERO, ms(25)), t0);
     }
 }

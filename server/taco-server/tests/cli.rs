@@ -26,6 +26,7 @@ fn help_lists_the_flags() {
         "--perturbation-std",
         "--mode",
         "--confirm",
+        "--deadline-margin-ms",
         "TACO_SEARCH_MODE",
         "TACO_MODEL",
         "TACO_LISTEN",
@@ -58,6 +59,26 @@ fn missing_model_fails_clearly() {
         !String::from_utf8_lossy(&out.stdout).contains("listening on"),
         "must not report listening"
     );
+}
+
+#[test]
+fn bad_deadline_margin_fails_clearly() {
+    for bad in ["-1", "NaN", "1001", "inf"] {
+        let out = bin()
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                &format!("--deadline-margin-ms={bad}"),
+            ])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2), "{bad}: {out:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("--deadline-margin-ms must be a finite number in [0, 1000]"),
+            "{bad}: {err}"
+        );
+    }
 }
 
 #[test]
