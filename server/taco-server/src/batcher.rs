@@ -120,10 +120,10 @@ struct Waiting {
 
 impl Waiting {
     /// Refuses a job that cannot finish before its deadline `d` when its work would end
-    /// `work_until` from now (`cost` estimates its own work). If the deadline would have held had the job started the moment it
-    /// arrived, the queue made it late: the server sheds it (RESOURCE_EXHAUSTED, "retry
-    /// later", the overload answer). Otherwise its deadline is shorter than its own work and it
-    /// fails with DEADLINE_EXCEEDED.
+    /// `work_until` from now (`cost` estimates its own work). If the deadline would have held
+    /// had the job started the moment it arrived, the queue made it late: the server sheds it
+    /// (RESOURCE_EXHAUSTED, "retry later", the overload answer). Otherwise its deadline is
+    /// shorter than its own work and it fails with DEADLINE_EXCEEDED.
     fn refuse(self, cost: &RowCost, work_until: Duration, d: Instant) {
         let e = refusal(
             self.arrived,
