@@ -62,6 +62,8 @@ impl Job {
 pub struct Envelope {
     pub job: Job,
     pub arrived: Instant,
+    /// When the engine must have finished: the client's deadline less the answer margin the
+    /// service keeps for the way back (`ServeConfig::deadline_margin`); `None`: no deadline.
     pub deadline: Option<Instant>,
     /// Released when the job is answered.
     pub permit: OwnedSemaphorePermit,
@@ -244,7 +246,7 @@ fn admit(engine: &mut Engine, batch: Vec<Envelope>, waiting: &mut Vec<Waiting>) 
         if deadline.is_some_and(|d| d <= picked) {
             metrics::dropped("deadline");
             job.fail(ServerError::DeadlineExceeded(format!(
-                "the deadline passed after {:.1} ms in the queue",
+                "the deadline (less the answer margin) passed after {:.1} ms in the queue",
                 arrived.elapsed().as_secs_f64() * 1e3
             )));
             continue;
